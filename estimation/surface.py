@@ -1,0 +1,87 @@
+"""Range image to surface: the cylindrical grid mesh (one vertex per valid pixel) and its normals."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimation.rig import RigConfig, pixel_to_xyz
+
+
+@dataclass(frozen=True)
+class GridMesh:
+    """A triangle mesh over the range grid, with the pixel <-> vertex correspondence."""
+
+    vertices: np.ndarray       # [V, 3] float64
+    faces: np.ndarray          # [F, 3] int64, wound so normals face the camera side (outward)
+    normals: np.ndarray        # [V, 3] unit vertex normals (area-weighted), NaN for a vertex with no face
+    pixel_vertex: np.ndarray   # [R, C] int64 vertex of each pixel, -1 where the range is missing
+    vertex_pixel: np.ndarray   # [V] int64 flat pixel index (i*C + j) of each vertex
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n_rows, n_cols) of the range grid."""
+        return self.pixel_vertex.shape
+
+    def pixel_normals(self) -> np.ndarray:
+        """Vertex normals laid out on the grid [R, C, 3], NaN where a pixel has no vertex or no face."""
+        out = np.full(self.shape + (3,), np.nan)
+        out.reshape(-1, 3)[self.vertex_pixel] = self.normals
+        return out
+
+    def pixel_points(self) -> np.ndarray:
+        """Vertex positions on the grid [R, C, 3], NaN where missing."""
+        out = np.full(self.shape + (3,), np.nan)
+        out.reshape(-1, 3)[self.vertex_pixel] = self.vertices
+        return out
+
+
+def valid_range(range_image: np.ndarray, rig: RigConfig) -> np.ndarray:
+    """Pixels whose range is a usable surface distance: finite, >= 0 and inside the rig's object cylinder."""
+    r = np.asarray(range_image, np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(r) & (r >= 0) & (r <= rig.object_radius * 1.05)
+
+
+def grid_triangles(valid: np.ndarray, r: np.ndarray, depth_jump: float) -> np.ndarray:
+    """Two triangles per quad of 4-neighbours (wrapping in phi), dropping any with a range step > depth_jump.
+
+    Returns flat pixel-index triples [F, 3].
+    """
+    n_rows, n_cols = valid.shape
+    i, j = np.meshgrid(np.arange(n_rows - 1), np.arange(n_cols), indexing="ij")
+    jn = (j + 1) % n_cols
+    a, b, c, d = i * n_cols + j, i * n_cols + jn, (i + 1) * n_cols + jn, (i + 1) * n_cols + j
+    tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    ok = valid.reshape(-1)[tris].all(axis=1)
+    rr = np.where(valid, r, 0.0).reshape(-1)[tris]
+    ok &= (rr.max(axis=1) - rr.min(axis=1)) <= depth_jump
+    return tris[ok]
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals [V, 3]; NaN for vertices that belong to no face."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    acc = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(acc, faces[:, k], fn)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.where(norm > 0, acc / np.where(norm > 0, norm, 1.0), np.nan)
+
+
+def range_to_mesh(range_image: np.ndarray, rig: RigConfig, depth_jump: float | None = None) -> GridMesh:
+    """Grid mesh of a range image (RIG.md layout); depth_jump defaults to the rig's mesh.depth_jump."""
+    r = np.asarray(range_image, np.float64)
+    if r.shape != (rig.n_rows, rig.n_cols):
+        raise ValueError(f"range image has shape {r.shape}; the rig expects {(rig.n_rows, rig.n_cols)}")
+    valid = valid_range(r, rig)
+    tris = grid_triangles(valid, r, rig.depth_jump if depth_jump is None else depth_jump)
+    vertex_pixel = np.nonzero(valid.reshape(-1))[0]
+    pixel_vertex = np.full(r.size, -1, np.int64)
+    pixel_vertex[vertex_pixel] = np.arange(len(vertex_pixel))
+    vertices = pixel_to_xyz(rig, r).reshape(-1, 3)[vertex_pixel]
+    faces = pixel_vertex[tris]
+    return GridMesh(vertices=vertices, faces=faces, normals=vertex_normals(vertices, faces),
+                    pixel_vertex=pixel_vertex.reshape(r.shape), vertex_pixel=vertex_pixel)
