@@ -8,6 +8,7 @@ import resource
 import statistics
 import time
 
+from app import planning
 from estimation.rig import RigConfig
 from sim.render import Renderer, RenderSettings
 from sim.scenes import get_scene
@@ -59,4 +60,56 @@ def format_sim(result: dict) -> str:
     for size, r in result["sizes"].items():
         lines.append(f"  {size}: {r['capture_s_median']:.2f} s/capture, {r['rays_per_s'] / 1e6:.2f} Mrays/s "
                      f"({r['rays_per_capture'] / 1e6:.1f} M rays, {r['object_pixels']} object pixels)")
+    return "\n".join(lines)
+
+
+# The planner benchmark: every built-in scene, all 60 lamps, at this size.
+PLAN_SIZE = 256
+
+
+def _median_plan(r, rig: RigConfig, cfg, shadows: bool | None, repeat: int) -> dict:
+    """Median seconds (total and per stage) of `repeat` plans of one range image."""
+    reports = [planning.plan_range(r, rig, cfg, shadows).report for _ in range(max(1, repeat))]
+    stages = {k: round(statistics.median(rep["timings"][k] for rep in reports), 3) for k in reports[0]["timings"]}
+    last = reports[-1]
+    return {"seconds_median": round(statistics.median(rep["seconds"] for rep in reports), 3),
+            "seconds_all": [rep["seconds"] for rep in reports], "stages_median": stages,
+            "shadows_skipped": last["shadows_skipped"], "shadow_rays": last["shadow_rays"],
+            "n_selected": last["n_selected"]}
+
+
+def bench_plan(rig: RigConfig, scenes: tuple[str, ...] | None = None, repeat: int = 3) -> dict:
+    """Seconds to plan all lamps per scene at PLAN_SIZE^2 (range -> mesh -> shadows/classes -> greedy), medians.
+
+    Convex scenes are also timed with shadow rays forced on, and every scene with the uncertainty planner.
+    """
+    from sim.scenes import SCENE_NAMES
+
+    rig = rig.with_size(PLAN_SIZE, PLAN_SIZE)
+    base = planning.load_planner_config()
+    paper = planning.with_choices(base, "paper", "paper")
+    unc = planning.with_choices(base, "uncertainty", "paper")
+    out = {"size": f"{PLAN_SIZE}x{PLAN_SIZE}", "lamps": rig.n_lamps, "repeat": repeat, "scenes": {}}
+    for name in scenes or SCENE_NAMES:
+        r = planning.scene_range(name, rig)
+        entry = {"paper": _median_plan(r, rig, paper, None, repeat)}
+        if entry["paper"]["shadows_skipped"]:
+            entry["paper_shadows_forced"] = _median_plan(r, rig, paper, True, repeat)
+        entry["uncertainty"] = _median_plan(r, rig, unc, None, repeat)
+        out["scenes"][name] = entry
+    return out
+
+
+def format_plan(result: dict) -> str:
+    """Human-readable lines for bench_plan's result."""
+    lines = [f"planner: {result['lamps']} lamps at {result['size']}, median of {result['repeat']} "
+             "(mesh + observation geometry with shadow rays + greedy)"]
+    for name, e in result["scenes"].items():
+        p = e["paper"]
+        shadows = ("shadow rays skipped (convex)" if p["shadows_skipped"]
+                   else f"{p['shadow_rays'] / 1e6:.2f} M shadow rays")
+        forced = (f", forced shadows {e['paper_shadows_forced']['seconds_median']:.2f} s"
+                  if "paper_shadows_forced" in e else "")
+        lines.append(f"  {name:<13} paper {p['seconds_median']:.2f} s ({p['n_selected']} lamps, {shadows}{forced}); "
+                     f"uncertainty {e['uncertainty']['seconds_median']:.2f} s ({e['uncertainty']['n_selected']} lamps)")
     return "\n".join(lines)

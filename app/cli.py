@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -10,8 +11,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from app import bench
+from app import bench, planning
 from app.config import rig_for
+from app.pipeline import estimate_session, load_estimation_config, parse_methods
 from app.progress import ProgressBar
 from app.session import Session
 from app.simulate import SimOptions, parse_lamps, simulate_session
@@ -48,11 +50,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session")
     p.add_argument("--json", action="store_true")
 
+    p = sub.add_parser("estimate", help="estimate reflectance of a recorded session (writes results/<method>/)")
+    p.add_argument("session")
+    p.add_argument("--methods", default="local", help="comma list of local (I), radiosity (II), photon (III)")
+    p.add_argument("--variant", choices=("paper", "robust"), help="method I variant (default: estimation config)")
+    p.add_argument("--config", help="estimation TOML (default configs/estimation.toml)")
+    p.add_argument("--json", action="store_true", help="print the report objects as JSON")
+
+    p = sub.add_parser("plan", help="choose the lamps to capture from the range scan (paper 2.3, Table 1, Fig. 8)")
+    p.add_argument("session", nargs="?", help="session directory: plans from its range.exr, writes session.toml")
+    p.add_argument("--scene", help=f"plan a built-in scene (simulates its range scan): {', '.join(SCENE_NAMES)}")
+    p.add_argument("--rig", help="rig TOML for --scene (default configs/rig.toml)")
+    p.add_argument("--rows", type=int, help="image rows for --scene (default: the rig's)")
+    p.add_argument("--cols", type=int, help="image columns for --scene (default: the rig's)")
+    p.add_argument("--config", help="estimation TOML (default configs/estimation.toml, section [planner])")
+    p.add_argument("--planner", choices=("paper", "uncertainty"), help="default: the config's planner.method")
+    p.add_argument("--classify", choices=("paper", "model"), help="default: the config's planner.classify")
+    p.add_argument("--shadows", choices=("auto", "on", "off"), default="auto",
+                   help="shadow rays: auto skips them on a convex surface")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 8 coverage curves")
+    p.add_argument("--sd-map", metavar="FILE.png", help="write the map of predicted standard deviations")
+
     p = sub.add_parser("demo", help="run the main job on the simulated default")
     p.add_argument("--out", help="where to write the demo session (default: a new folder under ./refscan-demo)")
 
     p = sub.add_parser("bench", help="measure speed (and errors) on this machine")
     p.add_argument("--sim", action="store_true", help="the forward simulator")
+    p.add_argument("--plan", action="store_true", help="the lamp planner on every scene at 256x256")
     p.add_argument("--json", action="store_true", help="one JSON document")
     p.add_argument("--repeat", type=int, default=3, help="runs per figure; medians are reported")
     return ap
@@ -100,15 +125,66 @@ def cmd_info(a: argparse.Namespace) -> int:
     return 0
 
 
+def format_reports(reports: dict[str, dict]) -> str:
+    """The error/time table of the methods run (Table 3 style image error, truth errors where known)."""
+    head = (f"{'method':<10} {'wall s':>8} {'img mean':>9} {'img var':>9} {'rel RMSE':>9} "
+            f"{'rho_d err':>9} {'rho_s err':>9} {'sigma err':>9} {'estimated':>9}")
+    lines = [head, "-" * len(head)]
+
+    def pct(x: float | None) -> str:
+        return f"{100 * x:8.2f}%" if x is not None else f"{'-':>9}"
+
+    for name, r in reports.items():
+        img = r["image_error"]
+        te = (r.get("truth_error") or {}).get("estimated") or {}
+        rel = [te.get(k, {}).get("mean_rel") for k in ("rho_d", "rho_s", "sigma")]
+        lines.append(f"{name:<10} {r['wall_s']['total']:8.2f} {img['mean']:9.3f} {img['variance']:9.3f} "
+                     f"{pct(img['relative_rmse'])} {pct(rel[0])} {pct(rel[1])} {pct(rel[2])} "
+                     f"{pct(r['coverage']['estimated'])}")
+    lines.append("img mean/var: |captured - re-rendered| summed over RGB, 0-255 = each capture's 99.9th percentile;"
+                 " parameter errors: mean relative, over estimated pixels")
+    return "\n".join(lines)
+
+
+def cmd_estimate(a: argparse.Namespace) -> int:
+    """refscan estimate."""
+    methods = parse_methods(a.methods)
+    cfg = load_estimation_config(a.config)
+    if a.variant:
+        cfg = dataclasses.replace(cfg, local=dataclasses.replace(cfg.local, variant=a.variant))
+    session = Session.open(a.session)
+    reports = estimate_session(session, methods, cfg, progress=None if a.json else
+                               lambda msg: print(f"estimate: {msg}", file=sys.stderr))
+    print(json.dumps(reports, indent=2) if a.json else format_reports(reports))
+    return 0
+
+
+def cmd_plan(a: argparse.Namespace) -> int:
+    """refscan plan."""
+    outcome = planning.plan_source(a.session, a.scene, config=a.config, rig=a.rig, rows=a.rows, cols=a.cols,
+                                   planner=a.planner, classify=a.classify,
+                                   shadows={"auto": None, "on": True, "off": False}[a.shadows],
+                                   want_sd=bool(a.sd_map))
+    if a.plot:
+        planning.plot_coverage(outcome, a.plot)
+    if a.sd_map:
+        planning.plot_sd_map(outcome, a.sd_map)
+    print(json.dumps(outcome.report, indent=2) if a.json else planning.format_report(outcome.report))
+    return 0
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     """refscan demo: today a small simulated session of the duck, summarised."""
     out = Path(a.out) if a.out else Path("refscan-demo") / time.strftime("%Y%m%d-%H%M%S")
     rig = rig_for(None, 96, 96)
-    lamps = [17, 29, 42, 6, 53]
+    plan = planning.plan_range(planning.scene_range("duck", rig), rig, planning.load_planner_config())
+    print(planning.format_report(plan.report))
+    lamps = plan.report["selected"]
     opts = SimOptions(spp=8, bounces=2, noise="default", seed=1)
     with ProgressBar(len(lamps), "demo: simulate duck") as bar:
         session = simulate_session(out, "duck", lamps, rig, opts,
                                    progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"))
+    session.log("plan", **planning.log_fields(plan.report))
     print(format_info(Session.open(session.path).info()))
     return 0
 
@@ -116,17 +192,22 @@ def cmd_demo(a: argparse.Namespace) -> int:
 def cmd_bench(a: argparse.Namespace) -> int:
     """refscan bench."""
     result: dict = {"machine": bench.machine()}
-    parts = [a.sim] if any([a.sim]) else [True]
-    if parts and (a.sim or not any([a.sim])):
+    parts = [a.sim] if any([a.sim, a.plan]) else [True]
+    if parts and (a.sim or not any([a.sim, a.plan])):
         result["sim"] = bench.bench_sim(rig_for(None), repeat=a.repeat)
         if not a.json:
             print(bench.format_sim(result["sim"]))
+    if a.plan:
+        result["plan"] = bench.bench_plan(rig_for(None), repeat=a.repeat)
+        if not a.json:
+            print(bench.format_plan(result["plan"]))
     result["peak_rss_mb"] = round(bench.peak_rss_mb(), 1)
     print(json.dumps(result, indent=2) if a.json else f"peak memory: {result['peak_rss_mb']:.0f} MB")
     return 0
 
 
-COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "demo": cmd_demo, "bench": cmd_bench}
+COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "estimate": cmd_estimate, "plan": cmd_plan,
+            "demo": cmd_demo, "bench": cmd_bench}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

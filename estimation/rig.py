@@ -237,7 +237,7 @@ def lamp_positions(rig: RigConfig) -> np.ndarray:
 
 
 def pixel_to_xyz(rig: RigConfig, range_image: np.ndarray) -> np.ndarray:
-    """Surface points from a range image (distance from the axis): [n_rows, n_cols, 3], NaN where missing."""
+    """Surface points r*e_r + z*e_z from a range image (signed along e_r): [n_rows, n_cols, 3], NaN where missing."""
     e_r, _ = rig_frames(rig)
     z = row_heights(rig)
     r = np.asarray(range_image, dtype=np.float64)

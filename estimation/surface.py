@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimation.rig import RigConfig, pixel_to_xyz
+from estimation.rig import RigConfig, pixel_to_xyz, view_vectors
 
 
 @dataclass(frozen=True)
@@ -38,10 +38,13 @@ class GridMesh:
 
 
 def valid_range(range_image: np.ndarray, rig: RigConfig) -> np.ndarray:
-    """Pixels whose range is a usable surface distance: finite, >= 0 and inside the rig's object cylinder."""
+    """Pixels whose range is a usable surface distance: finite and inside the rig's object cylinder.
+
+    Range is signed along e_r (negative for a point beyond the axis), so |r| is the distance from the axis.
+    """
     r = np.asarray(range_image, np.float64)
     with np.errstate(invalid="ignore"):
-        return np.isfinite(r) & (r >= 0) & (r <= rig.object_radius * 1.05)
+        return np.isfinite(r) & (np.abs(r) <= rig.object_radius * 1.05)
 
 
 def grid_triangles(valid: np.ndarray, r: np.ndarray, depth_jump: float) -> np.ndarray:
@@ -58,6 +61,19 @@ def grid_triangles(valid: np.ndarray, r: np.ndarray, depth_jump: float) -> np.nd
     rr = np.where(valid, r, 0.0).reshape(-1)[tris]
     ok &= (rr.max(axis=1) - rr.min(axis=1)) <= depth_jump
     return tris[ok]
+
+
+def face_the_camera(vertices: np.ndarray, faces: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """Re-wind faces whose normal points away from the camera rays that saw them (view [F, 3], summed V).
+
+    The grid's winding faces outward where r > 0; beyond the axis (r < 0) it is mirrored.
+    """
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    back = np.einsum("ij,ij->i", fn, view) < 0
+    out = faces.copy()
+    out[back] = faces[back][:, [0, 2, 1]]
+    return out
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -82,6 +98,6 @@ def range_to_mesh(range_image: np.ndarray, rig: RigConfig, depth_jump: float | N
     pixel_vertex = np.full(r.size, -1, np.int64)
     pixel_vertex[vertex_pixel] = np.arange(len(vertex_pixel))
     vertices = pixel_to_xyz(rig, r).reshape(-1, 3)[vertex_pixel]
-    faces = pixel_vertex[tris]
+    faces = face_the_camera(vertices, pixel_vertex[tris], view_vectors(rig).reshape(-1, 3)[tris].sum(axis=1))
     return GridMesh(vertices=vertices, faces=faces, normals=vertex_normals(vertices, faces),
                     pixel_vertex=pixel_vertex.reshape(r.shape), vertex_pixel=vertex_pixel)

@@ -202,10 +202,14 @@ class Renderer:
                            bary=p.bary[i])
 
     def range_image(self) -> np.ndarray:
-        """r[i, j]: distance of the first hit from the z axis, NaN where the ray missed (RIG.md)."""
+        """r[i, j]: distance of the first hit from the z axis, NaN where the ray missed (RIG.md).
+
+        Signed along e_r: a hit beyond the axis (the ray crossed it first) has r < 0, so r*e_r + z*e_z is
+        always the hit point.
+        """
         r = np.full(len(self._dirs), np.nan)
         pts = self.primary.points[self._hit_idx]
-        r[self._hit_idx] = np.hypot(pts[:, 0], pts[:, 1])
+        r[self._hit_idx] = -np.einsum("ij,ij->i", pts[:, :2], self._dirs[self._hit_idx, :2])
         return r.reshape(self.shape)
 
     def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -17,6 +17,7 @@ SCENE_NAMES: tuple[str, ...] = ("sphere", "vase", "vfold", "vfold-glossy", "duck
 
 SPOT_DIR = Path(__file__).parent / "data" / "spot"
 GREY = (0.5, 0.5, 0.5)
+VASE_FILLET_Z = 0.004  # height of the rounded rims between the vase's side and its flat caps
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,9 @@ class Scene:
     smooth_normals: bool
     convex: bool
     material: Material
+    # exact surface of revolution behind a faceted mesh: (r(z), z_lo, z_hi); hits with z_lo <= z <= z_hi are
+    # moved onto it radially and shaded with its exact normal, so range and shading match the smooth body
+    revolution: tuple[Callable[[np.ndarray], np.ndarray], float, float] | None = None
 
     def vertex_normals(self) -> np.ndarray:
         """Unit area-weighted outward vertex normals, shared across vertices at the same position."""
@@ -192,7 +196,7 @@ def _bezier(p0: np.ndarray, c: np.ndarray, p2: np.ndarray, n: int) -> np.ndarray
 
 def _vase_profile(z0: float, z1: float, n_side: int) -> np.ndarray:
     """The closed (r, z) profile from the bottom pole to the top pole, flat caps with rounded rims."""
-    fillet_r, fillet_z, n_fillet = 0.006, 0.004, 6
+    fillet_r, fillet_z, n_fillet = 0.006, VASE_FILLET_Z, 6
     zs = np.linspace(z0 + fillet_z, z1 - fillet_z, n_side + 1)
     side = np.column_stack([_vase_radius(zs, z0, z1), zs])
     r_end = float(_vase_radius(z0, z0, z1))  # r(z0) == r(z1) by symmetry
@@ -248,6 +252,7 @@ def _vase_scene() -> Scene:
         smooth_normals=True,
         convex=True,
         material=_banded_material(edges, colours, (0.2, 0.2, 0.2), 0.15),
+        revolution=(lambda z: _vase_radius(z, z0, z1), z0 + VASE_FILLET_Z, z1 - VASE_FILLET_Z),
     )
 
 

@@ -71,6 +71,8 @@ class SceneTracer:
                 u, v = h.u[hit, None], h.v[hit, None]
                 ns = ng.copy()
                 ns[hit] = normalize((1 - u - v) * self._vn[f[:, 0]] + u * self._vn[f[:, 1]] + v * self._vn[f[:, 2]])
+        if self.scene.revolution is not None:
+            pts, ns = _onto_revolution(self.scene.revolution, pts, ns, hit)
         flip = dot(ng, d) > 0
         ns = np.where(flip[:, None], -ns, ns)
         ns = np.where(hit[:, None], ns, 0.0)
@@ -91,3 +93,20 @@ class SceneTracer:
     def offset(self) -> float:
         """How far a secondary ray's origin is moved off its surface."""
         return surface_offset(self.scale)
+
+
+def _onto_revolution(rev: tuple, points: np.ndarray, normals: np.ndarray, hit: np.ndarray):
+    """Move hits on a faceted surface of revolution radially onto r(z), with the exact normal there."""
+    radius, z_lo, z_hi = rev
+    rxy = np.hypot(points[:, 0], points[:, 1])
+    on = hit & (points[:, 2] >= z_lo) & (points[:, 2] <= z_hi) & (rxy > 0)
+    if not on.any():
+        return points, normals
+    z = points[on, 2]
+    h = 1e-6
+    slope = (radius(z + h) - radius(z - h)) / (2 * h)
+    e_r = points[on, :2] / rxy[on, None]
+    pts, nrm = points.copy(), normals.copy()
+    pts[on, :2] = radius(z)[:, None] * e_r
+    nrm[on] = normalize(np.column_stack([e_r, -slope]))
+    return pts, nrm

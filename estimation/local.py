@@ -1,0 +1,350 @@
+"""Method I: local Torrance-Sparrow estimation per surface point (seed paper section 3, eqs. 5-7).
+
+Two variants, both vectorised over all points:
+- `paper`: rho_d from the T_diff observation with the smallest theta_d (eq. 5); rho_s and sigma from the
+  two T_both observations with the smallest theta_r, diffuse part subtracted (eq. 6), solved in closed
+  form in the log domain (eq. 7). Ill-conditioned or noise-dominated pairs are not trusted.
+- `robust`: a weighted nonlinear least-squares fit of (rho_d RGB, rho_s RGB, sigma) to every unshadowed,
+  unclipped observation of the point (T_diff, T_both and T_none alike). For a fixed sigma the model is
+  linear in rho_d and rho_s, so sigma is found by variable projection: the weighted residual is profiled
+  on a log-spaced sigma grid and refined by golden-section steps, and rho_d, rho_s >= 0 come from the
+  2x2 non-negative linear solve per channel at that sigma. Parameter standard deviations follow from the
+  Jacobian at the solution (Gauss-Newton covariance) and decide what the data determine.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from estimation.noise import noise_sd
+from estimation.observe import T_BOTH, T_DIFF, Observations
+from estimation.rig import SensorConfig
+from estimation.states import (
+    ESTIMATED,
+    NOT_ESTIMABLE,
+    NOTE_CLIPPED_EXCLUDED,
+    NOTE_ILL_CONDITIONED,
+    NOTE_SPECULAR_NOT_DETECTED,
+)
+
+
+class LocalConfigError(ValueError):
+    """A [local] setting in configs/estimation.toml is invalid; the message names the key."""
+
+
+@dataclass(frozen=True)
+class LocalConfig:
+    """Knobs of method I ([local] in configs/estimation.toml)."""
+
+    variant: str = "paper"           # "paper" (eqs. 5-7) or "robust" (joint weighted fit)
+    cos_min: float = 0.05            # observations with cos(theta_d) or cos(theta_v) below this are unused
+    min_dtheta2_deg2: float = 4.0    # eq. 7 needs |theta_r2^2 - theta_r1^2| >= this (deg^2), else ill-conditioned
+    noise_k: float = 3.0             # a specular residual below noise_k sensor sd counts as no signal
+    sigma_min: float = 0.003         # search range of sigma (rad)
+    sigma_max: float = 1.2
+    sigma_grid: int = 40             # profile points of the robust fit
+    refine_steps: int = 12           # golden-section steps after the grid
+    max_rel_sd_sigma: float = 0.5    # robust: sigma and rho_s trusted when their predicted sd / value is below this
+    rho_s_max: float = 10.0          # robust: upper bound of rho_s (a lobe fitted to noise runs away otherwise)
+    lobe_chi2: float = 25.0          # robust: a lobe is detected when it lowers chi^2 by more than this
+    window: int = 5                  # W of the W x W fill window (3.2)
+    sigma_default: float = 0.1       # sigma written where no specular lobe was detected (rho_s = 0 there)
+    detect_theta_deg: float = 5.0    # "no lobe" (rho_s = 0) is concluded only from an observation this close
+                                     # to the mirror direction; farther, an undetected lobe is not estimable
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.variant in ("paper", "robust"), "variant", "'paper' or 'robust'"),
+            (0 <= self.cos_min < 1, "cos_min", "in [0, 1)"),
+            (self.min_dtheta2_deg2 >= 0, "min_dtheta2_deg2", ">= 0"),
+            (self.noise_k >= 0, "noise_k", ">= 0"),
+            (0 < self.sigma_min < self.sigma_max, "sigma_min/sigma_max", "0 < sigma_min < sigma_max"),
+            (self.sigma_grid >= 4, "sigma_grid", ">= 4"),
+            (self.refine_steps >= 0, "refine_steps", ">= 0"),
+            (self.max_rel_sd_sigma > 0, "max_rel_sd_sigma", "> 0"),
+            (self.rho_s_max > 0, "rho_s_max", "> 0"),
+            (self.lobe_chi2 >= 0, "lobe_chi2", ">= 0"),
+            (self.window >= 1 and self.window % 2 == 1, "window", "an odd integer >= 1"),
+            (self.sigma_default > 0, "sigma_default", "> 0"),
+            (0 < self.detect_theta_deg < 90, "detect_theta_deg", "in (0, 90)"),
+        ]
+        for ok, key, want in checks:
+            if not ok:
+                raise LocalConfigError(f"estimation config: local.{key} = {getattr(self, key.split('/')[0])!r} "
+                                       f"is invalid; expected {want}")
+
+
+def local_config_from_dict(table: dict) -> LocalConfig:
+    """Build a LocalConfig from the [local] table; unknown keys and wrong types name the key."""
+    kinds = {f.name: f.type for f in fields(LocalConfig)}
+    kw = {}
+    for key, value in table.items():
+        if key not in kinds:
+            raise LocalConfigError(f"estimation config: unknown key local.{key}")
+        want = {"str": str, "int": int, "float": (int, float)}[kinds[key]]
+        if isinstance(value, bool) or not isinstance(value, want):
+            raise LocalConfigError(f"estimation config: local.{key} = {value!r} is invalid; expected {kinds[key]}")
+        kw[key] = float(value) if kinds[key] == "float" else value
+    return LocalConfig(**kw)
+
+
+@dataclass(frozen=True)
+class LocalResult:
+    """Per surface point [N] estimates and states (flags before filling)."""
+
+    rho_d: np.ndarray         # [N, 3]
+    rho_s: np.ndarray         # [N, 3]
+    sigma: np.ndarray         # [N]
+    diffuse_state: np.ndarray   # [N] uint32 ESTIMATED or NOT_ESTIMABLE
+    specular_state: np.ndarray  # [N] uint32
+    notes: np.ndarray         # [N] uint32 NOTE_* bits
+    sd_sigma: np.ndarray      # [N] predicted sd of sigma (robust; NaN for the paper variant)
+
+
+def radiance_sd(radiance: np.ndarray, sensor: SensorConfig) -> np.ndarray:
+    """Standard deviation of a radiance measurement, from the sensor model (in radiance units)."""
+    return noise_sd(np.asarray(radiance, np.float64) * sensor.gain, sensor) / sensor.gain
+
+
+def usable_observations(obs: Observations, images: np.ndarray, sensor: SensorConfig, cos_min: float) -> np.ndarray:
+    """[P, N] visible (eq. 2, unshadowed), finite, unclipped, not too grazing, at a grid-interior point.
+
+    A point on the mesh border (hole, depth jump, first or last row) has a one-sided normal: it is left to
+    the fill rather than trusted.
+    """
+    finite = np.isfinite(images).all(axis=-1)
+    clipped = (np.where(finite[..., None], images, 0.0) >= sensor.saturation * (1 - 1e-6)).any(axis=-1)
+    return (obs.visible & finite & ~clipped & (obs.cos_d > cos_min) & (obs.cos_v[None] > cos_min)
+            & obs.interior[None])
+
+
+def clipped_observations(obs: Observations, images: np.ndarray, sensor: SensorConfig) -> np.ndarray:
+    """[N] a visible observation of the point was clipped at saturation (and so left out)."""
+    clipped = (np.nan_to_num(images, nan=0.0, posinf=np.inf) >= sensor.saturation * (1 - 1e-6)).any(axis=-1)
+    return (clipped & obs.visible).any(axis=0)
+
+
+def to_radiance(images: np.ndarray, sensor: SensorConfig) -> np.ndarray:
+    """Recorded values -> radiance (divide by the sensor gain)."""
+    return np.asarray(images, np.float64) / sensor.gain
+
+
+def diffuse_from_tdiff(obs: Observations, radiance: np.ndarray, usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 5: rho_d = pi I / (E cos theta_d) from the usable T_diff observation of smallest theta_d; [N,3], [N]."""
+    cand = usable & (obs.cls == T_DIFF)
+    score = np.where(cand, obs.cos_d, -np.inf)
+    best = np.argmax(score, axis=0)
+    has = cand.any(axis=0)
+    n = np.arange(radiance.shape[1])
+    e = obs.irradiance[best, n].astype(np.float64)
+    cd = obs.cos_d[best, n].astype(np.float64)
+    rho_d = np.where(has[:, None], np.pi * radiance[best, n] / np.where(has, e * cd, 1.0)[:, None], 0.0)
+    return np.maximum(rho_d, 0.0), has
+
+
+def diffuse_prediction(obs: Observations, rho_d: np.ndarray) -> np.ndarray:
+    """E (rho_d/pi) cos theta_d for every observation, [P, N, 3] (eq. 1's diffuse term)."""
+    return (obs.irradiance * np.maximum(obs.cos_d, 0.0))[..., None].astype(np.float64) * (rho_d[None] / np.pi)
+
+
+def specular_two_point(
+    obs: Observations, radiance: np.ndarray, rho_d: np.ndarray, usable: np.ndarray, sensor: SensorConfig,
+    cfg: LocalConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eqs. 6-7 on the two usable T_both observations of smallest theta_r: rho_s [N,3], sigma [N], state, notes."""
+    n_pts = radiance.shape[1]
+    cand = usable & (obs.cls == T_BOTH)
+    th2 = obs.theta_r.astype(np.float64) ** 2
+    p1 = np.argmin(np.where(cand, th2, np.inf), axis=0)
+    # the second observation: smallest theta_r among those far enough from the first for eq. 7 to be
+    # well conditioned (on a body of revolution the mirror-image lamp has exactly the same theta_r)
+    min_dt2 = math.radians(1.0) ** 2 * cfg.min_dtheta2_deg2
+    far = cand & (th2 - th2[p1, np.arange(n_pts)][None] >= min_dt2)
+    p2 = np.argmin(np.where(far, th2, np.inf), axis=0)
+    n = np.arange(n_pts)
+    has2 = cand.sum(axis=0) >= 2
+    has_far = far.any(axis=0)
+    spec = radiance - diffuse_prediction(obs, rho_d)                     # eq. 6
+    s1, s2 = spec[p1, n], spec[p2, n]                                    # [N, 3]
+    sd1 = radiance_sd(radiance[p1, n], sensor).sum(axis=1)
+    sd2 = radiance_sd(radiance[p2, n], sensor).sum(axis=1)
+    cv = obs.cos_v
+    y1 = s1 * (cv / obs.irradiance[p1, n])[:, None]                     # eq. 7 left-hand sides, per channel
+    y2 = s2 * (cv / obs.irradiance[p2, n])[:, None]
+    t1, t2 = obs.theta_r[p1, n].astype(np.float64), obs.theta_r[p2, n].astype(np.float64)
+    sum1, sum2 = s1.sum(axis=1), s2.sum(axis=1)
+    detected = has2 & (sum1 > cfg.noise_k * sd1)
+    dtheta2 = t2**2 - t1**2
+    well_posed = has_far & (dtheta2 >= min_dt2)
+    y1s, y2s = y1.sum(axis=1), y2.sum(axis=1)
+    ratio_ok = (sum2 > cfg.noise_k * sd2) & (y1s > y2s)
+    good = detected & well_posed & ratio_ok
+    log_ratio = np.log(np.where(good, y1s, 2.0) / np.where(good, y2s, 1.0))
+    sigma = np.sqrt(np.where(good, dtheta2 / (2 * log_ratio), cfg.sigma_default**2))
+    sigma = np.clip(sigma, cfg.sigma_min, cfg.sigma_max)
+    rho_s = np.where(good[:, None], np.maximum(y1, 0.0) * np.exp(t1**2 / (2 * sigma**2))[:, None], 0.0)
+    rho_s = np.where(np.isfinite(rho_s), rho_s, 0.0)
+    not_detected = has2 & ~detected & (t1 <= math.radians(cfg.detect_theta_deg))
+    state = np.where(good | not_detected, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+    notes = np.where(not_detected, NOTE_SPECULAR_NOT_DETECTED, 0) | np.where(
+        detected & ~(well_posed & ratio_ok), NOTE_ILL_CONDITIONED, 0)
+    sigma = np.where(not_detected, cfg.sigma_default, sigma)
+    return rho_s, sigma, state, notes.astype(np.uint32)
+
+
+def _nnls2(a11: np.ndarray, a12: np.ndarray, a22: np.ndarray, b1: np.ndarray, b2: np.ndarray, x2_max: float):
+    """Solution of the 2x2 normal equations [[a11,a12],[a12,a22]] x = b with x >= 0 and x2 <= x2_max."""
+    det = a11 * a22 - a12**2
+    ok = det > 1e-12 * np.maximum(a11 * a22, 1e-300)
+    x1 = np.where(ok, (a22 * b1 - a12 * b2) / np.where(ok, det, 1.0), 0.0)
+    x2 = np.where(ok, (a11 * b2 - a12 * b1) / np.where(ok, det, 1.0), 0.0)
+    only1 = np.maximum(b1, 0.0) / np.where(a11 > 0, a11, 1.0)
+    only2 = np.minimum(np.maximum(b2, 0.0) / np.where(a22 > 0, a22, 1.0), x2_max)
+    bad = ~ok | (x1 < 0) | (x2 < 0)
+    # on the boundary: the better of (x1, 0) and (0, x2), measured by the quadratic form
+    f1 = -2 * b1 * only1 + a11 * only1**2
+    f2 = -2 * b2 * only2 + a22 * only2**2
+    use1 = f1 <= f2
+    x1 = np.where(bad, np.where(use1, only1, 0.0), x1)
+    x2 = np.where(bad, np.where(use1, 0.0, only2), x2)
+    over = x2 > x2_max
+    x2 = np.where(over, x2_max, x2)
+    x1 = np.where(over, np.maximum(b1 - a12 * x2_max, 0.0) / np.where(a11 > 0, a11, 1.0), x1)
+    return x1, x2
+
+
+def _profile(sigma: np.ndarray, a: np.ndarray, theta_r: np.ndarray, w: np.ndarray, y: np.ndarray, cv: np.ndarray,
+             rho_s_max: float):
+    """For sigma [N]: weighted residual [N] and the non-negative rho_d, rho_s [N,3] of the linear sub-problem."""
+    g = np.exp(-0.5 * (theta_r / sigma[None]) ** 2) / cv[None]            # [P, N] specular basis / E
+    bd, bs = a, g                                                         # basis per unit E, [P, N]
+    a11 = np.sum(w * bd * bd, axis=0)
+    a12 = np.sum(w * bd * bs, axis=0)
+    a22 = np.sum(w * bs * bs, axis=0)
+    b1 = np.einsum("pn,pnc->nc", w * bd, y)
+    b2 = np.einsum("pn,pnc->nc", w * bs, y)
+    x1, x2 = _nnls2(a11[:, None], a12[:, None], a22[:, None], b1, b2, rho_s_max)
+    pred = bd[..., None] * x1[None] + bs[..., None] * x2[None]
+    res = np.sum(w[..., None] * (y - pred) ** 2, axis=(0, 2))
+    return res, x1, x2
+
+
+@dataclass(frozen=True)
+class RobustFit:
+    """The joint weighted fit per point."""
+
+    kd: np.ndarray          # [N, 3] rho_d / pi
+    ks: np.ndarray          # [N, 3] rho_s
+    sigma: np.ndarray       # [N]
+    sd_sigma: np.ndarray    # [N] predicted standard deviation of sigma
+    sd_ks: np.ndarray       # [N] predicted standard deviation of sum(rho_s)
+    n_obs: np.ndarray       # [N] usable observations
+    kd_diffuse: np.ndarray  # [N, 3] rho_d / pi of the diffuse-only model
+    lobe_gain: np.ndarray   # [N] chi^2 of the diffuse-only model minus chi^2 of the full model
+
+
+def robust_fit(
+    obs: Observations, radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
+) -> RobustFit:
+    """Weighted nonlinear least squares of eq. 1 on all usable observations of each point (variable projection)."""
+    e = obs.irradiance.astype(np.float64)
+    y = radiance / np.where(usable, e, 1.0)[..., None]                    # radiance per unit E
+    var = (radiance_sd(radiance, sensor).mean(axis=-1) / np.where(usable, e, 1.0)) ** 2
+    w = np.where(usable, 1.0 / np.maximum(var, 1e-30), 0.0)
+    y = np.where(usable[..., None], y, 0.0)
+    a = np.maximum(obs.cos_d.astype(np.float64), 0.0)
+    cv = np.maximum(obs.cos_v, 1e-6)
+    th = obs.theta_r.astype(np.float64)
+    n_pts = radiance.shape[1]
+    grid = np.geomspace(cfg.sigma_min, cfg.sigma_max, cfg.sigma_grid)
+    res = np.stack([_profile(np.full(n_pts, s), a, th, w, y, cv, cfg.rho_s_max)[0] for s in grid])   # [G, N]
+    k = np.argmin(res, axis=0)
+    lo = np.log(grid[np.maximum(k - 1, 0)])
+    hi = np.log(grid[np.minimum(k + 1, len(grid) - 1)])
+    invphi = (math.sqrt(5) - 1) / 2
+    c, d = hi - invphi * (hi - lo), lo + invphi * (hi - lo)
+    fc = _profile(np.exp(c), a, th, w, y, cv, cfg.rho_s_max)[0]
+    fd = _profile(np.exp(d), a, th, w, y, cv, cfg.rho_s_max)[0]
+    for _ in range(cfg.refine_steps):                                     # golden section on log sigma
+        left = fc < fd
+        hi, lo = np.where(left, d, hi), np.where(left, lo, c)
+        d_new, c_new = np.where(left, c, lo + invphi * (hi - lo)), np.where(left, hi - invphi * (hi - lo), d)
+        f_new = _profile(np.exp(np.where(left, c_new, d_new)), a, th, w, y, cv, cfg.rho_s_max)[0]
+        fc, fd = np.where(left, f_new, fd), np.where(left, fc, f_new)
+        c, d = c_new, d_new
+    sigma = np.exp((lo + hi) / 2)
+    best_grid = res[k, np.arange(n_pts)]
+    final, x1, x2 = _profile(sigma, a, th, w, y, cv, cfg.rho_s_max)
+    sigma = np.where(final <= best_grid, sigma, grid[k])
+    _, x1, x2 = _profile(sigma, a, th, w, y, cv, cfg.rho_s_max)
+    sd_sigma, sd_ks = _lobe_sd(sigma, x2, a, th, w, cv)
+    # the diffuse-only model, for the likelihood-ratio test of a lobe
+    a11 = np.sum(w * a * a, axis=0)[:, None]
+    kd0 = np.maximum(np.einsum("pn,pnc->nc", w * a, y), 0.0) / np.where(a11 > 0, a11, 1.0)
+    chi2_0 = np.sum(w[..., None] * (y - a[..., None] * kd0[None]) ** 2, axis=(0, 2))
+    lobe_gain = chi2_0 - _profile(sigma, a, th, w, y, cv, cfg.rho_s_max)[0]
+    return RobustFit(x1, x2, sigma, sd_sigma, sd_ks, usable.sum(axis=0), kd0, lobe_gain)
+
+
+def _lobe_sd(sigma: np.ndarray, rho_s: np.ndarray, a: np.ndarray, th: np.ndarray, w: np.ndarray,
+             cv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton sd of sigma and of sum(rho_s) from the 3x3 Fisher matrix of (sum kd, sum ks, sigma)."""
+    ks = rho_s.sum(axis=1)
+    g = np.exp(-0.5 * (th / sigma[None]) ** 2) / cv[None]
+    dsig = ks[None] * g * th**2 / sigma[None] ** 3
+    cols = [a, g, dsig]
+    fisher = np.empty((len(sigma), 3, 3))
+    for i in range(3):
+        for j in range(3):
+            fisher[:, i, j] = np.sum(w / 3.0 * cols[i] * cols[j], axis=0)
+    fisher += np.eye(3) * 1e-12 * np.trace(fisher, axis1=1, axis2=2)[:, None, None]
+    try:
+        cov = np.linalg.inv(fisher)
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(fisher)
+    def sd(v: np.ndarray) -> np.ndarray:
+        return np.where(np.isfinite(v) & (v >= 0), np.sqrt(np.abs(v)), np.inf)
+
+    return sd(cov[:, 2, 2]), sd(cov[:, 1, 1])
+
+
+def estimate_local(
+    obs: Observations, images: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
+    fill_diffuse: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> LocalResult:
+    """Method I on all surface points; images are the captured values [P, N, 3] in the order of obs.lamps.
+
+    fill_diffuse(rho_d [N,3], state [N]) -> rho_d [N,3] supplies rho_d (3.2 fill) where no T_diff observation
+    gave one, before the diffuse part is subtracted from the T_both observations (eq. 6).
+    """
+    radiance = to_radiance(images, sensor)
+    usable = usable_observations(obs, images, sensor, cfg.cos_min)
+    radiance = np.where(usable[..., None], radiance, 0.0)
+    notes = np.where(clipped_observations(obs, images, sensor), NOTE_CLIPPED_EXCLUDED, 0).astype(np.uint32)
+    n = radiance.shape[1]
+    if cfg.variant == "paper":
+        rho_d, has_d = diffuse_from_tdiff(obs, radiance, usable)
+        d_state = np.where(has_d, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+        rho_d_all = fill_diffuse(rho_d, d_state) if fill_diffuse is not None else rho_d
+        rho_s, sigma, s_state, s_notes = specular_two_point(obs, radiance, rho_d_all, usable, sensor, cfg)
+        return LocalResult(rho_d, rho_s, sigma, d_state, s_state, notes | s_notes, np.full(n, np.nan))
+    fit = robust_fit(obs, radiance, usable, sensor, cfg)
+    ks, sigma, n_obs = fit.ks, fit.sigma, fit.n_obs
+    detected = (ks.sum(axis=1) > 0) & (fit.lobe_gain > cfg.lobe_chi2)
+    trusted = (detected & (fit.sd_sigma < cfg.max_rel_sd_sigma * sigma)
+               & (fit.sd_ks < cfg.max_rel_sd_sigma * ks.sum(axis=1)) & (n_obs >= 3) & (ks.max(axis=1) < cfg.rho_s_max))
+    # a lobe that is not detected, or whose (rho_s, sigma) the data do not pin down, is not kept: the point is
+    # explained as diffuse (a wide, weak lobe could otherwise stand in for the albedo)
+    rho_d = np.pi * np.where(trusted[:, None], fit.kd, fit.kd_diffuse)
+    ks = np.where(trusted[:, None], ks, 0.0)
+    d_state = np.where(n_obs >= 1, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+    near_mirror = (np.where(usable, obs.theta_r, np.inf).min(axis=0) <= math.radians(cfg.detect_theta_deg))
+    no_lobe = ~detected & (n_obs >= 2) & near_mirror
+    s_state = np.where(trusted | no_lobe, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+    s_notes = np.where(no_lobe, NOTE_SPECULAR_NOT_DETECTED, 0) | np.where(detected & ~trusted, NOTE_ILL_CONDITIONED, 0)
+    sigma = np.where(trusted, sigma, cfg.sigma_default)
+    return LocalResult(rho_d, ks, sigma, d_state, s_state, notes | s_notes.astype(np.uint32), fit.sd_sigma)

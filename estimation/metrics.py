@@ -1,0 +1,61 @@
+"""Error measures: image error as the paper's Table 3, and parameter error against ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def image_error(captured: np.ndarray, predicted: np.ndarray, usable: np.ndarray) -> dict:
+    """Table 3: mean and variance of |captured - predicted| summed over RGB on a 0-255 scale, and relative RMSE.
+
+    captured, predicted [P, N, 3] linear radiance; usable [P, N] (finite, unclipped). Each capture p is scaled
+    so that 255 is its own 99.9th percentile over usable pixel values; the relative RMSE is on linear
+    radiance: sqrt(sum (c - p)^2 / sum c^2) over all usable pixels of all captures.
+    """
+    diffs, rel_num, rel_den, per_lamp = [], 0.0, 0.0, []
+    for p in range(captured.shape[0]):
+        m = usable[p]
+        if not m.any():
+            per_lamp.append(None)
+            continue
+        c, q = captured[p][m], predicted[p][m]
+        top = float(np.percentile(c, 99.9))
+        scale = 255.0 / top if top > 0 else 0.0
+        d = np.abs(c - q).sum(axis=1) * scale
+        diffs.append(d)
+        rel_num += float(np.sum((c - q) ** 2))
+        rel_den += float(np.sum(c**2))
+        per_lamp.append({"mean": float(d.mean()), "variance": float(d.var()), "scale_255": top})
+    if not diffs:
+        return {"mean": None, "variance": None, "relative_rmse": None, "per_lamp": per_lamp}
+    d = np.concatenate(diffs)
+    return {"mean": float(d.mean()), "variance": float(d.var()),
+            "relative_rmse": float(np.sqrt(rel_num / rel_den)) if rel_den > 0 else None, "per_lamp": per_lamp}
+
+
+def _stats(est: np.ndarray, true: np.ndarray, rel_floor: float) -> dict:
+    """RMSE, mean absolute and mean relative error (relative where |truth| > rel_floor)."""
+    if est.size == 0:
+        return {"rmse": None, "mean_abs": None, "mean_rel": None, "n": 0}
+    err = est - true
+    rel_mask = np.abs(true) > rel_floor
+    rel = np.abs(err[rel_mask]) / np.abs(true[rel_mask])
+    return {"rmse": float(np.sqrt(np.mean(err**2))), "mean_abs": float(np.mean(np.abs(err))),
+            "mean_rel": float(rel.mean()) if rel.size else None, "n": int(est.size)}
+
+
+def parameter_errors(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], masks: dict[str, np.ndarray]) -> dict:
+    """Errors of rho_d (per channel and overall), rho_s and sigma, each over its own mask [R, C].
+
+    Relative errors skip truths below 0.01; sigma is compared only where the true rho_s > 0 (elsewhere the
+    lobe does not exist and sigma has no meaning).
+    """
+    out = {}
+    for name in ("rho_d", "rho_s"):
+        e, t = est[name][masks[name]], truth[name][masks[name]]
+        out[name] = _stats(e, t, 0.01)
+        for k, ch in enumerate("RGB"):
+            out[name][ch] = _stats(e[:, k], t[:, k], 0.01)
+    lobe = masks["sigma"] & (np.nan_to_num(truth["rho_s"]).max(axis=-1) > 0)
+    out["sigma"] = _stats(est["sigma"][lobe], truth["sigma"][lobe], 1e-6)
+    return out
