@@ -6,9 +6,13 @@ import os
 import platform
 import resource
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 from app import planning
+from app.session import Session
+from app.simulate import SimOptions, simulate_session
 from estimation.rig import RigConfig
 from sim.render import Renderer, RenderSettings
 from sim.scenes import get_scene
@@ -78,18 +82,18 @@ def _median_plan(r, rig: RigConfig, cfg, shadows: bool | None, repeat: int) -> d
             "n_selected": last["n_selected"]}
 
 
-def bench_plan(rig: RigConfig, scenes: tuple[str, ...] | None = None, repeat: int = 3) -> dict:
-    """Seconds to plan all lamps per scene at PLAN_SIZE^2 (range -> mesh -> shadows/classes -> greedy), medians.
+def bench_plan(rig: RigConfig, scenes: tuple[str, ...] | None = None, repeat: int = 3, size: int = PLAN_SIZE) -> dict:
+    """Seconds to plan all lamps per scene at size^2 (range -> mesh -> shadows/classes -> greedy), medians.
 
     Convex scenes are also timed with shadow rays forced on, and every scene with the uncertainty planner.
     """
     from sim.scenes import SCENE_NAMES
 
-    rig = rig.with_size(PLAN_SIZE, PLAN_SIZE)
+    rig = rig.with_size(size, size)
     base = planning.load_planner_config()
     paper = planning.with_choices(base, "paper", "paper")
     unc = planning.with_choices(base, "uncertainty", "paper")
-    out = {"size": f"{PLAN_SIZE}x{PLAN_SIZE}", "lamps": rig.n_lamps, "repeat": repeat, "scenes": {}}
+    out = {"size": f"{size}x{size}", "lamps": rig.n_lamps, "repeat": repeat, "scenes": {}}
     for name in scenes or SCENE_NAMES:
         r = planning.scene_range(name, rig)
         entry = {"paper": _median_plan(r, rig, paper, None, repeat)}
@@ -112,4 +116,57 @@ def format_plan(result: dict) -> str:
                   if "paper_shadows_forced" in e else "")
         lines.append(f"  {name:<13} paper {p['seconds_median']:.2f} s ({p['n_selected']} lamps, {shadows}{forced}); "
                      f"uncertainty {e['uncertainty']['seconds_median']:.2f} s ({e['uncertainty']['n_selected']} lamps)")
+    return "\n".join(lines)
+
+
+def simulated_bench_session(out: Path, rig: RigConfig, scene: str, n_lamps: int, spp: int, bounces: int) -> Session:
+    """A session of `scene` captured with the planner's first n_lamps lamps (noise on), for the estimate bench."""
+    plan = planning.plan_range(planning.scene_range(scene, rig), rig, planning.load_planner_config())
+    lamps = list(plan.report["selected"])[:n_lamps]
+    extra = [p for p in range(rig.n_lamps) if p not in lamps]
+    lamps += extra[: max(0, n_lamps - len(lamps))]
+    return simulate_session(out, scene, lamps, rig, SimOptions(spp=spp, bounces=bounces, noise="default", seed=0))
+
+
+def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps: int = 12, repeat: int = 3,
+                   methods: tuple[str, ...] | None = None, spp: int = 16, bounces: int = 3) -> dict:
+    """Per-stage seconds (medians of `repeat`) and errors of each available method on a simulated session."""
+    from app.pipeline import METHODS, estimate_session, load_estimation_config
+
+    methods = tuple(methods or METHODS)
+    cfg = load_estimation_config()
+    with tempfile.TemporaryDirectory(prefix="refscan-bench-") as tmp:
+        t0 = time.perf_counter()
+        session = simulated_bench_session(Path(tmp) / "session", rig.with_size(size, size), scene, n_lamps, spp,
+                                          bounces)
+        sim_s = time.perf_counter() - t0
+        runs = [estimate_session(session, methods, cfg) for _ in range(repeat)]
+    out = {"scene": scene, "size": f"{size}x{size}", "lamps": runs[0][methods[0]]["lamps"], "repeat": repeat,
+           "simulate_s": round(sim_s, 2), "methods": {}}
+    for m in methods:
+        stages = runs[0][m]["wall_s"]
+        med = {k: round(statistics.median(r[m]["wall_s"][k] for r in runs), 4) for k in stages}
+        rep = runs[0][m]
+        te = (rep.get("truth_error") or {}).get("estimated") or {}
+        out["methods"][m] = {
+            "wall_s": med,
+            "image_error": {k: rep["image_error"][k] for k in ("mean", "variance", "relative_rmse")},
+            "truth_error_estimated": {k: te.get(k, {}).get("mean_rel") for k in ("rho_d", "rho_s", "sigma")},
+            "coverage": rep["coverage"],
+        }
+    return out
+
+
+def format_estimate(result: dict) -> str:
+    """Human-readable lines for bench_estimate's result."""
+    lines = [f"estimation: {result['scene']} {result['size']}, {len(result['lamps'])} captures, "
+             f"median of {result['repeat']} (session simulated in {result['simulate_s']:.1f} s)"]
+    for m, r in result["methods"].items():
+        w = r["wall_s"]
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in w.items() if k not in ("total", "method_total"))
+        img, te = r["image_error"], r["truth_error_estimated"]
+        errs = ", ".join(f"{k} {100 * v:.2f}%" for k, v in te.items() if v is not None)
+        lines.append(f"  {m}: total {w['total']:.2f} s, method {w['method_total']:.2f} s ({stages}); image error "
+                     f"mean {img['mean']:.2f} var {img['variance']:.2f} rel RMSE {100 * img['relative_rmse']:.2f}%;"
+                     f" truth (estimated pixels) {errs}")
     return "\n".join(lines)

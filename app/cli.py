@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -13,7 +12,7 @@ from pathlib import Path
 
 from app import bench, planning
 from app.config import rig_for
-from app.pipeline import estimate_session, load_estimation_config, parse_methods
+from app.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
 from app.progress import ProgressBar
 from app.session import Session
 from app.simulate import SimOptions, parse_lamps, simulate_session
@@ -53,7 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("estimate", help="estimate reflectance of a recorded session (writes results/<method>/)")
     p.add_argument("session")
     p.add_argument("--methods", default="local", help="comma list of local (I), radiosity (II), photon (III)")
-    p.add_argument("--variant", choices=("paper", "robust"), help="method I variant (default: estimation config)")
+    p.add_argument("--variant", choices=("paper", "robust", "joint"),
+                   help="paper: the paper's method for each method run; robust: method I's joint weighted fit; "
+                        "joint: method III's joint solver (default: configs/estimation.toml)")
     p.add_argument("--config", help="estimation TOML (default configs/estimation.toml)")
     p.add_argument("--json", action="store_true", help="print the report objects as JSON")
 
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim", action="store_true", help="the forward simulator")
     p.add_argument("--plan", action="store_true", help="the lamp planner on every scene at 256x256")
     p.add_argument("--json", action="store_true", help="one JSON document")
+    p.add_argument("--estimate", action="store_true", help="the estimation methods on a simulated session")
+    p.add_argument("--scene", default="duck", help="scene of the --estimate session (default duck)")
+    p.add_argument("--size", type=int, default=256, help="rows and columns of the --estimate session")
     p.add_argument("--repeat", type=int, default=3, help="runs per figure; medians are reported")
     return ap
 
@@ -150,8 +154,7 @@ def cmd_estimate(a: argparse.Namespace) -> int:
     """refscan estimate."""
     methods = parse_methods(a.methods)
     cfg = load_estimation_config(a.config)
-    if a.variant:
-        cfg = dataclasses.replace(cfg, local=dataclasses.replace(cfg.local, variant=a.variant))
+    cfg = with_variant(cfg, a.variant)
     session = Session.open(a.session)
     reports = estimate_session(session, methods, cfg, progress=None if a.json else
                                lambda msg: print(f"estimate: {msg}", file=sys.stderr))
@@ -190,17 +193,20 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    """refscan bench."""
+    """refscan bench: the parts asked for (--sim, --plan, --estimate; all of them when none is given)."""
+    every = not (a.sim or a.plan or a.estimate)
     result: dict = {"machine": bench.machine()}
-    parts = [a.sim] if any([a.sim, a.plan]) else [True]
-    if parts and (a.sim or not any([a.sim, a.plan])):
-        result["sim"] = bench.bench_sim(rig_for(None), repeat=a.repeat)
-        if not a.json:
-            print(bench.format_sim(result["sim"]))
-    if a.plan:
-        result["plan"] = bench.bench_plan(rig_for(None), repeat=a.repeat)
-        if not a.json:
-            print(bench.format_plan(result["plan"]))
+    parts = [
+        ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
+        ("plan", a.plan, lambda: bench.bench_plan(rig_for(None), repeat=a.repeat), bench.format_plan),
+        ("estimate", a.estimate, lambda: bench.bench_estimate(rig_for(None), scene=a.scene, size=a.size,
+                                                              repeat=a.repeat), bench.format_estimate),
+    ]
+    for name, asked, run, fmt in parts:
+        if asked or every:
+            result[name] = run()
+            if not a.json:
+                print(fmt(result[name]), flush=True)
     result["peak_rss_mb"] = round(bench.peak_rss_mb(), 1)
     print(json.dumps(result, indent=2) if a.json else f"peak memory: {result['peak_rss_mb']:.0f} MB")
     return 0

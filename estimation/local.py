@@ -49,7 +49,7 @@ class LocalConfig:
     sigma_grid: int = 40             # profile points of the robust fit
     refine_steps: int = 12           # golden-section steps after the grid
     max_rel_sd_sigma: float = 0.5    # robust: sigma and rho_s trusted when their predicted sd / value is below this
-    rho_s_max: float = 10.0          # robust: upper bound of rho_s (a lobe fitted to noise runs away otherwise)
+    rho_s_max: float = 10.0          # upper bound of a believable rho_s (a lobe fitted to noise runs away otherwise)
     lobe_chi2: float = 25.0          # robust: a lobe is detected when it lowers chi^2 by more than this
     window: int = 5                  # W of the W x W fill window (3.2)
     sigma_default: float = 0.1       # sigma written where no specular lobe was detected (rho_s = 0 there)
@@ -185,13 +185,17 @@ def specular_two_point(
     good = detected & well_posed & ratio_ok
     log_ratio = np.log(np.where(good, y1s, 2.0) / np.where(good, y2s, 1.0))
     sigma = np.sqrt(np.where(good, dtheta2 / (2 * log_ratio), cfg.sigma_default**2))
-    sigma = np.clip(sigma, cfg.sigma_min, cfg.sigma_max)
-    rho_s = np.where(good[:, None], np.maximum(y1, 0.0) * np.exp(t1**2 / (2 * sigma**2))[:, None], 0.0)
-    rho_s = np.where(np.isfinite(rho_s), rho_s, 0.0)
+    # a sigma outside the search range, or a rho_s beyond its bound, means the pair did not determine the lobe
+    good &= (sigma >= cfg.sigma_min) & (sigma <= cfg.sigma_max)
+    sigma = np.where(good, sigma, cfg.sigma_default)
+    with np.errstate(over="ignore"):
+        rho_s = np.where(good[:, None], np.maximum(y1, 0.0) * np.exp(t1**2 / (2 * sigma**2))[:, None], 0.0)
+    good &= np.isfinite(rho_s).all(axis=1) & (rho_s.max(axis=1) <= cfg.rho_s_max)
+    rho_s = np.where(good[:, None], rho_s, 0.0)
+    sigma = np.where(good, sigma, cfg.sigma_default)
     not_detected = has2 & ~detected & (t1 <= math.radians(cfg.detect_theta_deg))
     state = np.where(good | not_detected, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
-    notes = np.where(not_detected, NOTE_SPECULAR_NOT_DETECTED, 0) | np.where(
-        detected & ~(well_posed & ratio_ok), NOTE_ILL_CONDITIONED, 0)
+    notes = np.where(not_detected, NOTE_SPECULAR_NOT_DETECTED, 0) | np.where(detected & ~good, NOTE_ILL_CONDITIONED, 0)
     sigma = np.where(not_detected, cfg.sigma_default, sigma)
     return rho_s, sigma, state, notes.astype(np.uint32)
 

@@ -9,6 +9,7 @@ import select
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,7 +108,7 @@ class DigitizerDevice:
         self.faults = faults if faults is not None else DigitizerFaults()
         self.identity = identity
         self.scans_started = 0
-        self.commands: list[str] = []
+        self.commands: deque[str] = deque(maxlen=1000)  # recent command payloads, for tests and debugging
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)
@@ -116,6 +117,7 @@ class DigitizerDevice:
         self._state_lock = threading.Lock()
         self._scan: _Scan | None = None
         self._worker: threading.Thread | None = None
+        self._timers: list[threading.Timer] = []
         self._error: int | None = None
         self._last_id = 0
         self._completed: dict[int, str] = {}
@@ -139,6 +141,8 @@ class DigitizerDevice:
                 self._scan.abort.set()
         if self._worker is not None:
             self._worker.join(timeout=5)
+        for timer in self._timers:
+            timer.cancel()
         if self._reader.is_alive():
             self._reader.join(timeout=5)
         self._close_master()
@@ -367,6 +371,7 @@ class DigitizerDevice:
             timer = threading.Timer(f.file_delay, self._write_image,
                                     args=(relative, scan, rendered["image"], lamps, truncated))
             timer.daemon = True
+            self._timers = [t for t in self._timers if t.is_alive()] + [timer]
             timer.start()
 
     def _fail(self, scan: _Scan, code: int, text: str) -> None:

@@ -145,3 +145,17 @@ def test_unavailable_and_unknown_methods_are_clear_errors():
     with pytest.raises(PipelineError, match="unknown method"):
         parse_methods("magic")
     assert parse_methods("I,local") == ["local"]
+
+
+def test_default_estimation_config_file_equals_the_dataclass_defaults():
+    from app.pipeline import load_estimation_config
+    assert load_estimation_config().local == LocalConfig()
+
+
+def test_bad_local_config_value_names_the_key(tmp_path):
+    from app.pipeline import load_estimation_config
+    from estimation.local import LocalConfigError
+    path = tmp_path / "est.toml"
+    path.write_text("[local]\nwindow = 4\n")
+    with pytest.raises(LocalConfigError, match="local.window"):
+        load_estimation_config(path)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -71,7 +72,7 @@ def test_texture_scan_sees_exactly_the_lamps_whose_coils_are_on(
 def test_unknown_scan_kind_is_rejected_before_sending(lab: SimLab, digitizer: Digitizer) -> None:
     with pytest.raises(ValueError, match="range"):
         digitizer.scan("colour")
-    assert lab.digitizer.commands == []
+    assert list(lab.digitizer.commands) == []
 
 
 def test_checksum_mismatch_is_detected(lab: SimLab, lab_config: LabConfig) -> None:
@@ -224,10 +225,11 @@ def test_late_file_within_the_timeout_is_waited_for(lab: SimLab, digitizer: Digi
 def test_file_later_than_the_timeout_is_device_timeout_with_lamps_off(
     lab: SimLab, lab_config: LabConfig, wire_lamps: Callable[[], list[int]]
 ) -> None:
-    lab.digitizer.faults.file_delay = 1.5
+    lab.digitizer.faults.file_delay = 1.0
     lab.digitizer.faults.file_late = Trigger(times=1)
+    dig_cfg = dataclasses.replace(lab_config.digitizer, image_timeout=0.3)
     with pytest.raises(DeviceTimeout) as err:
-        with LampBank(lab_config.lamp_bank) as bank, Digitizer(lab_config.digitizer) as dig:
+        with LampBank(lab_config.lamp_bank) as bank, Digitizer(dig_cfg) as dig:
             bank.on(9)
             dig.scan("texture")
     assert err.value.step == "texture scan: wait for image" and "scan_000001_texture.exr" in str(err.value)

@@ -223,6 +223,11 @@ def test_bank_is_not_kept_alive_by_watchdog_or_atexit(lab: SimLab, lab_config) -
     del bank
     gc.collect()
     assert ref() is None
+    forgotten = LampBank(lab_config.lamp_bank).connect()  # never closed: watchdog thread and atexit hold weakrefs
+    ref = weakref.ref(forgotten)
+    del forgotten
+    gc.collect()
+    assert ref() is None
 
 
 def test_interpreter_exit_switches_all_off(lab: SimLab) -> None:

@@ -26,6 +26,7 @@ class RawModbusServer:
         self.coils = {unit: [False] * n_coils for unit in units}
         self.requests: list[tuple[int, int]] = []  # (unit, function code)
         self._sock = socket.create_server(("127.0.0.1", 0))
+        self._sock.settimeout(0.05)
         self.port = self._sock.getsockname()[1]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._accept, daemon=True)
@@ -34,15 +35,18 @@ class RawModbusServer:
     def close(self) -> None:
         """Stop accepting and close the listener."""
         self._stop.set()
-        self._sock.close()
         self._thread.join(timeout=2)
+        self._sock.close()
 
     def _accept(self) -> None:
         while not self._stop.is_set():
             try:
                 conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
             except OSError:
                 return
+            conn.settimeout(None)
             threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
 
     @staticmethod

@@ -37,13 +37,12 @@ def closed_form_theta_r(obs, rig):
     return np.arccos(np.clip(np.einsum("nk,pnk->pn", normals, h), -1, 1)), normals
 
 
-def test_sphere_theta_r_matches_closed_form_within_one_degree(sphere):
+def test_sphere_theta_r_matches_closed_form_within_half_a_degree(sphere):
     _, rig, obs = sphere
-    theta, normals = closed_form_theta_r(obs, rig)
-    lat = np.degrees(np.arcsin(np.clip(normals[:, 2], -1, 1)))
-    inner = np.abs(lat) < 75          # grid normals are within 1 degree away from the poles (test_surface)
-    assert inner.mean() > 0.8
-    assert np.degrees(np.abs(obs.theta_r[:, inner] - theta[:, inner])).max() < 1.0
+    theta, _ = closed_form_theta_r(obs, rig)
+    inner = obs.interior              # the first and last rows' one-sided normals are a few degrees off
+    assert inner.mean() > 0.9
+    assert np.degrees(np.abs(obs.theta_r[:, inner] - theta[:, inner])).max() < 0.5
 
 
 def test_sphere_classes_agree_with_closed_form_away_from_the_thresholds(sphere):
@@ -54,11 +53,10 @@ def test_sphere_classes_agree_with_closed_form_away_from_the_thresholds(sphere):
     expect = np.where(lit, T_NONE, NOT_VISIBLE)
     expect[lit & (theta > rig.theta_th1)] = T_DIFF
     expect[lit & (theta <= rig.theta_th2)] = T_BOTH
-    margin = np.radians(1.5)
-    lat = np.degrees(np.arcsin(np.clip(normals[:, 2], -1, 1)))
+    margin = np.radians(0.5)
     clear = ((np.abs(theta - rig.theta_th1) > margin) & (np.abs(theta - rig.theta_th2) > margin)
-             & (np.abs(np.einsum("nk,pnk->pn", normals, lamp - obs.points[None])) > 0.02) & (np.abs(lat) < 75)[None])
-    assert clear.mean() > 0.7
+             & (np.abs(np.einsum("nk,pnk->pn", normals, lamp - obs.points[None])) > 0.01) & obs.interior[None])
+    assert clear.mean() > 0.85
     np.testing.assert_array_equal(obs.cls[clear], expect[clear])
     assert {T_DIFF, T_BOTH, T_NONE} <= set(np.unique(obs.cls[clear]).tolist())
 

@@ -1,0 +1,127 @@
+"""What every estimation method shares: the session's mesh, observation geometry and captured values."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.session import Session
+from estimation.fill import fill
+from estimation.observe import Observations, observation_geometry
+from estimation.states import (
+    COLUMN_INTERPOLATED,
+    ESTIMATED,
+    NO_SURFACE,
+    NOT_ESTIMABLE,
+    WINDOW_FILLED,
+    overall_state,
+    pack_flags,
+)
+from estimation.surface import GridMesh, range_to_mesh, valid_range
+
+
+class PipelineError(ValueError):
+    """The session or the request cannot be estimated; the message says why."""
+
+
+@dataclass
+class Prepared:
+    """What every method shares: the mesh, the observation geometry and the captured values at surface pixels."""
+
+    session: Session
+    mesh: GridMesh
+    obs: Observations
+    images: np.ndarray                  # [P, N, 3] recorded values in the order of obs.lamps
+    surface: np.ndarray                 # [R, C] pixels with a usable range value
+    wall_s: dict[str, float]
+    skipped: list[dict]
+
+
+def prepare(session: Session) -> Prepared:
+    """Load captures, build the grid mesh and the observation geometry of the captured (not held-out) lamps."""
+    wall: dict[str, float] = {}
+    rig = session.rig
+    t0 = time.perf_counter()
+    held = set(session.held_out)
+    lamps = [p for p in session.captured_lamps() if p not in held]
+    missing = [p for p in session.plan if p not in session.captured_lamps()]
+    if missing:
+        names = ", ".join(f"captures/lamp_{p:03d}.exr" for p in missing)
+        raise PipelineError(f"session {session.path}: planned captures missing: {names}")
+    if not lamps:
+        raise PipelineError(f"session {session.path}: no captures to estimate from")
+    rng = session.read_range()
+    captures = [session.read_capture(p) for p in lamps]
+    wall["load"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mesh = range_to_mesh(rng, rig)
+    wall["mesh"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    obs = observation_geometry(mesh, rig, lamps=np.asarray(lamps))
+    wall["observation_geometry"] = time.perf_counter() - t0
+    images = np.stack([c.reshape(-1, 3)[obs.pixels] for c in captures]).astype(np.float64)
+    skipped = []
+    if obs.shadows_skipped:
+        skipped.append({"stage": "shadow rays", "why": "the surface has no concave vertex, so no point can "
+                        "shadow another"})
+    return Prepared(session, mesh, obs, images, valid_range(rng, rig), wall, skipped)
+
+
+def to_maps(prep: Prepared, values: np.ndarray, fill_value: float = np.nan) -> np.ndarray:
+    """Scatter per-point values [N, K] onto the image grid [R, C, K]."""
+    r, c = prep.surface.shape
+    out = np.full((r * c, values.shape[1]), fill_value)
+    out[prep.obs.pixels] = values
+    return out.reshape(r, c, values.shape[1])
+
+
+def state_map(prep: Prepared, state: np.ndarray) -> np.ndarray:
+    """Per-point states [N] onto the grid [R, C]; surface pixels without a point are NOT_ESTIMABLE."""
+    r, c = prep.surface.shape
+    out = np.where(prep.surface.reshape(-1), NOT_ESTIMABLE, NO_SURFACE).astype(np.uint32)
+    out[prep.obs.pixels] = state
+    return out.reshape(r, c)
+
+
+def at_points(prep: Prepared, maps: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Parameter maps sampled at the surface points: rho_d [N,3], rho_s [N,3], sigma [N]."""
+    px = prep.obs.pixels
+    return (maps["rho_d"].reshape(-1, 3)[px], maps["rho_s"].reshape(-1, 3)[px], maps["sigma"].reshape(-1)[px])
+
+
+
+
+def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray, diffuse: np.ndarray,
+                  specular: np.ndarray, notes: np.ndarray, window: int, sigma_default: float,
+                  ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-point estimates and states -> filled parameter maps (3.2) and the packed flags."""
+    rho_d_map, d_new = fill(to_maps(prep, rho_d), state_map(prep, diffuse), prep.surface, window, 0.0)
+    spec = np.concatenate([rho_s, sigma[:, None]], axis=1)
+    spec_f, s_new = fill(to_maps(prep, spec), state_map(prep, specular), prep.surface, window,
+                         np.array([0, 0, 0, sigma_default]))
+    note_map = np.zeros(prep.surface.size, np.uint32)
+    note_map[prep.obs.pixels] = notes
+    flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
+    return {"rho_d": rho_d_map, "rho_s": spec_f[..., :3], "sigma": spec_f[..., 3]}, flags
+
+
+def coverage(flags: np.ndarray) -> dict:
+    """Share of surface pixels in each overall state."""
+    st = overall_state(flags)
+    n = max(1, int((st != NO_SURFACE).sum()))
+    return {name: float((st == v).sum() / n) for name, v in (
+        ("estimated", ESTIMATED), ("window_filled", WINDOW_FILLED),
+        ("column_interpolated", COLUMN_INTERPOLATED), ("not_estimable", NOT_ESTIMABLE))}
+
+
+@dataclass
+class MethodOutput:
+    """A method's result: filled maps, flags, the captures re-rendered from it, stage times, own report fields."""
+
+    maps: dict[str, np.ndarray]
+    flags: np.ndarray
+    predicted: np.ndarray          # [P, N, 3] radiance of every capture re-rendered from the estimate
+    wall_s: dict[str, float]
+    report: dict
