@@ -177,7 +177,7 @@ def cmd_plan(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    """refscan demo: today a small simulated session of the duck, summarised."""
+    """refscan demo: plan, simulate the planned captures of the duck, estimate with every method, print the table."""
     out = Path(a.out) if a.out else Path("refscan-demo") / time.strftime("%Y%m%d-%H%M%S")
     rig = rig_for(None, 96, 96)
     plan = planning.plan_range(planning.scene_range("duck", rig), rig, planning.load_planner_config())
@@ -189,6 +189,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
                                    progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"))
     session.log("plan", **planning.log_fields(plan.report))
     print(format_info(Session.open(session.path).info()))
+    from app.pipeline import METHODS
+    reports = estimate_session(session, list(METHODS), load_estimation_config(),
+                               progress=lambda msg: print(f"demo: estimate: {msg}", file=sys.stderr))
+    print(format_reports(reports))
+    print(f"results in {session.path / 'results'}")
     return 0
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 from pathlib import Path
 from types import TracebackType
@@ -98,7 +98,9 @@ class _Garbled:
 class Digitizer:
     """Thin client of the digitizer's line protocol over a serial port or pyserial URL."""
 
-    def __init__(self, config: DigitizerConfig) -> None:
+    def __init__(self, config: DigitizerConfig, port: str | None = None) -> None:
+        if port is not None:
+            config = replace(config, port=port)
         self.config = config
         self.device = f"{config.name} ({config.port})"
         self._buf = bytearray()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from types import MappingProxyType
 from typing import Any
 
 from pymodbus import FramerType
@@ -12,7 +13,7 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 from drivers.config import LampBankConfig
 from drivers.errors import DeviceBusy, DeviceFault, DeviceTimeout, Disconnected, ProtocolError
 
-EXCEPTION_NAMES = {
+EXCEPTION_NAMES = MappingProxyType({
     1: "illegal function",
     2: "illegal data address",
     3: "illegal data value",
@@ -22,7 +23,7 @@ EXCEPTION_NAMES = {
     8: "memory parity error",
     10: "gateway path unavailable",
     11: "gateway target failed to respond",
-}
+})
 BUSY_CODES = (5, 6)
 
 

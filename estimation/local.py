@@ -28,6 +28,7 @@ from estimation.states import (
     NOT_ESTIMABLE,
     NOTE_CLIPPED_EXCLUDED,
     NOTE_ILL_CONDITIONED,
+    NOTE_MISFIT,
     NOTE_SPECULAR_NOT_DETECTED,
 )
 
@@ -46,11 +47,12 @@ class LocalConfig:
     noise_k: float = 3.0             # a specular residual below noise_k sensor sd counts as no signal
     sigma_min: float = 0.003         # search range of sigma (rad)
     sigma_max: float = 1.2
-    sigma_grid: int = 40             # profile points of the robust fit
-    refine_steps: int = 12           # golden-section steps after the grid
+    sigma_grid: int = 24             # profile points of the robust fit
+    refine_steps: int = 20           # golden-section steps after the grid
     max_rel_sd_sigma: float = 0.5    # robust: sigma and rho_s trusted when their predicted sd / value is below this
     rho_s_max: float = 10.0          # upper bound of a believable rho_s (a lobe fitted to noise runs away otherwise)
     lobe_chi2: float = 25.0          # robust: a lobe is detected when it lowers chi^2 by more than this
+    max_reduced_chi2: float = 9.0    # robust: a point whose fit leaves chi^2/dof above this is not trusted
     window: int = 5                  # W of the W x W fill window (3.2)
     sigma_default: float = 0.1       # sigma written where no specular lobe was detected (rho_s = 0 there)
     detect_theta_deg: float = 5.0    # "no lobe" (rho_s = 0) is concluded only from an observation this close
@@ -68,6 +70,7 @@ class LocalConfig:
             (self.max_rel_sd_sigma > 0, "max_rel_sd_sigma", "> 0"),
             (self.rho_s_max > 0, "rho_s_max", "> 0"),
             (self.lobe_chi2 >= 0, "lobe_chi2", ">= 0"),
+            (self.max_reduced_chi2 > 0, "max_reduced_chi2", "> 0"),
             (self.window >= 1 and self.window % 2 == 1, "window", "an odd integer >= 1"),
             (self.sigma_default > 0, "sigma_default", "> 0"),
             (0 < self.detect_theta_deg < 90, "detect_theta_deg", "in (0, 90)"),
@@ -221,19 +224,31 @@ def _nnls2(a11: np.ndarray, a12: np.ndarray, a22: np.ndarray, b1: np.ndarray, b2
     return x1, x2
 
 
-def _profile(sigma: np.ndarray, a: np.ndarray, theta_r: np.ndarray, w: np.ndarray, y: np.ndarray, cv: np.ndarray,
-             rho_s_max: float):
-    """For sigma [N]: weighted residual [N] and the non-negative rho_d, rho_s [N,3] of the linear sub-problem."""
-    g = np.exp(-0.5 * (theta_r / sigma[None]) ** 2) / cv[None]            # [P, N] specular basis / E
-    bd, bs = a, g                                                         # basis per unit E, [P, N]
-    a11 = np.sum(w * bd * bd, axis=0)
-    a12 = np.sum(w * bd * bs, axis=0)
-    a22 = np.sum(w * bs * bs, axis=0)
-    b1 = np.einsum("pn,pnc->nc", w * bd, y)
-    b2 = np.einsum("pn,pnc->nc", w * bs, y)
-    x1, x2 = _nnls2(a11[:, None], a12[:, None], a22[:, None], b1, b2, rho_s_max)
-    pred = bd[..., None] * x1[None] + bs[..., None] * x2[None]
-    res = np.sum(w[..., None] * (y - pred) ** 2, axis=(0, 2))
+@dataclass(frozen=True)
+class _Fixed:
+    """The sigma-independent parts of the weighted least-squares problem of each point."""
+
+    w: np.ndarray     # [P, N] weights 1/var (0 where unusable)
+    wy: np.ndarray    # [P, N, 3] w * y
+    a: np.ndarray     # [P, N] diffuse basis cos(theta_d)
+    th2: np.ndarray   # [P, N] theta_r^2
+    cv: np.ndarray    # [N] cos(theta_v)
+    a11: np.ndarray   # [N] sum w a^2
+    b1: np.ndarray    # [N, 3] sum w a y
+    yy: np.ndarray    # [N] sum over lamps and channels of w y^2
+
+
+def _profile(sigma: np.ndarray, f: _Fixed, rho_s_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For sigma [N]: weighted residual [N] and the non-negative rho_d/pi, rho_s [N,3] of the linear sub-problem."""
+    g = np.exp(-0.5 * f.th2 / sigma[None] ** 2) / f.cv[None]            # [P, N] specular basis per unit E
+    wg = f.w * g
+    a12 = np.sum(wg * f.a, axis=0)[:, None]
+    a22 = np.sum(wg * g, axis=0)[:, None]
+    b2 = np.einsum("pn,pnc->nc", g, f.wy)
+    a11 = f.a11[:, None]
+    x1, x2 = _nnls2(a11, a12, a22, f.b1, b2, rho_s_max)
+    quad = a11 * x1**2 + 2 * a12 * x1 * x2 + a22 * x2**2
+    res = f.yy - np.sum(2 * (x1 * f.b1 + x2 * b2) - quad, axis=1)
     return res, x1, x2
 
 
@@ -249,6 +264,8 @@ class RobustFit:
     n_obs: np.ndarray       # [N] usable observations
     kd_diffuse: np.ndarray  # [N, 3] rho_d / pi of the diffuse-only model
     lobe_gain: np.ndarray   # [N] chi^2 of the diffuse-only model minus chi^2 of the full model
+    chi2: np.ndarray        # [N] chi^2 of the full model
+    chi2_diffuse: np.ndarray  # [N] chi^2 of the diffuse-only model
 
 
 def robust_fit(
@@ -263,35 +280,41 @@ def robust_fit(
     a = np.maximum(obs.cos_d.astype(np.float64), 0.0)
     cv = np.maximum(obs.cos_v, 1e-6)
     th = obs.theta_r.astype(np.float64)
+    wy = w[..., None] * y
+    fx = _Fixed(w=w, wy=wy, a=a, th2=th**2, cv=cv, a11=np.sum(w * a * a, axis=0),
+                b1=np.einsum("pn,pnc->nc", a, wy), yy=np.sum(wy * y, axis=(0, 2)))
     n_pts = radiance.shape[1]
+
+    def profile(sig: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _profile(sig, fx, cfg.rho_s_max)
+
     grid = np.geomspace(cfg.sigma_min, cfg.sigma_max, cfg.sigma_grid)
-    res = np.stack([_profile(np.full(n_pts, s), a, th, w, y, cv, cfg.rho_s_max)[0] for s in grid])   # [G, N]
+    res = np.stack([profile(np.full(n_pts, s))[0] for s in grid])       # [G, N]
     k = np.argmin(res, axis=0)
     lo = np.log(grid[np.maximum(k - 1, 0)])
     hi = np.log(grid[np.minimum(k + 1, len(grid) - 1)])
     invphi = (math.sqrt(5) - 1) / 2
     c, d = hi - invphi * (hi - lo), lo + invphi * (hi - lo)
-    fc = _profile(np.exp(c), a, th, w, y, cv, cfg.rho_s_max)[0]
-    fd = _profile(np.exp(d), a, th, w, y, cv, cfg.rho_s_max)[0]
+    fc, fd = profile(np.exp(c))[0], profile(np.exp(d))[0]
     for _ in range(cfg.refine_steps):                                     # golden section on log sigma
         left = fc < fd
         hi, lo = np.where(left, d, hi), np.where(left, lo, c)
         d_new, c_new = np.where(left, c, lo + invphi * (hi - lo)), np.where(left, hi - invphi * (hi - lo), d)
-        f_new = _profile(np.exp(np.where(left, c_new, d_new)), a, th, w, y, cv, cfg.rho_s_max)[0]
+        f_new = profile(np.exp(np.where(left, c_new, d_new)))[0]
         fc, fd = np.where(left, f_new, fd), np.where(left, fc, f_new)
         c, d = c_new, d_new
     sigma = np.exp((lo + hi) / 2)
-    best_grid = res[k, np.arange(n_pts)]
-    final, x1, x2 = _profile(sigma, a, th, w, y, cv, cfg.rho_s_max)
-    sigma = np.where(final <= best_grid, sigma, grid[k])
-    _, x1, x2 = _profile(sigma, a, th, w, y, cv, cfg.rho_s_max)
+    final, x1, x2 = profile(sigma)
+    better = final <= res[k, np.arange(n_pts)]
+    sigma = np.where(better, sigma, grid[k])
+    chi2_full, x1, x2 = profile(sigma)
     sd_sigma, sd_ks = _lobe_sd(sigma, x2, a, th, w, cv)
     # the diffuse-only model, for the likelihood-ratio test of a lobe
-    a11 = np.sum(w * a * a, axis=0)[:, None]
-    kd0 = np.maximum(np.einsum("pn,pnc->nc", w * a, y), 0.0) / np.where(a11 > 0, a11, 1.0)
-    chi2_0 = np.sum(w[..., None] * (y - a[..., None] * kd0[None]) ** 2, axis=(0, 2))
-    lobe_gain = chi2_0 - _profile(sigma, a, th, w, y, cv, cfg.rho_s_max)[0]
-    return RobustFit(x1, x2, sigma, sd_sigma, sd_ks, usable.sum(axis=0), kd0, lobe_gain)
+    a11 = fx.a11[:, None]
+    kd0 = np.maximum(fx.b1, 0.0) / np.where(a11 > 0, a11, 1.0)
+    chi2_0 = fx.yy - np.sum(2 * kd0 * fx.b1 - a11 * kd0**2, axis=1)
+    lobe_gain = chi2_0 - chi2_full
+    return RobustFit(x1, x2, sigma, sd_sigma, sd_ks, usable.sum(axis=0), kd0, lobe_gain, chi2_full, chi2_0)
 
 
 def _lobe_sd(sigma: np.ndarray, rho_s: np.ndarray, a: np.ndarray, th: np.ndarray, w: np.ndarray,
@@ -345,10 +368,15 @@ def estimate_local(
     # explained as diffuse (a wide, weak lobe could otherwise stand in for the albedo)
     rho_d = np.pi * np.where(trusted[:, None], fit.kd, fit.kd_diffuse)
     ks = np.where(trusted[:, None], ks, 0.0)
-    d_state = np.where(n_obs >= 1, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+    # goodness of fit of the model kept: 3 channels per observation, 7 (lobe) or 3 (diffuse) parameters
+    chi2 = np.where(trusted, fit.chi2, fit.chi2_diffuse)
+    dof = 3 * n_obs - np.where(trusted, 7, 3)
+    misfit = (dof > 0) & (chi2 > cfg.max_reduced_chi2 * np.maximum(dof, 1))
+    d_state = np.where((n_obs >= 1) & ~misfit, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
     near_mirror = (np.where(usable, obs.theta_r, np.inf).min(axis=0) <= math.radians(cfg.detect_theta_deg))
     no_lobe = ~detected & (n_obs >= 2) & near_mirror
-    s_state = np.where(trusted | no_lobe, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
-    s_notes = np.where(no_lobe, NOTE_SPECULAR_NOT_DETECTED, 0) | np.where(detected & ~trusted, NOTE_ILL_CONDITIONED, 0)
+    s_state = np.where((trusted | no_lobe) & ~misfit, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+    s_notes = (np.where(no_lobe, NOTE_SPECULAR_NOT_DETECTED, 0) | np.where(detected & ~trusted, NOTE_ILL_CONDITIONED, 0)
+               | np.where(misfit, NOTE_MISFIT, 0))
     sigma = np.where(trusted, sigma, cfg.sigma_default)
     return LocalResult(rho_d, ks, sigma, d_state, s_state, notes | s_notes.astype(np.uint32), fit.sd_sigma)

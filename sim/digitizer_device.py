@@ -59,8 +59,7 @@ def unframe(line: bytes) -> tuple[str | None, int]:
 
 @dataclass
 class DigitizerFaults:
-    """Injectable digitizer faults; reply Trigger events are the command keyword (IDN?, STAT?, SCAN, HOME,
-    ABORT, CLEAR, DONE?) or PROG / DONE for scan lines; scan-time Trigger events are RANGE / TEXTURE."""
+    """Injectable digitizer faults; Trigger events: command keyword / PROG / DONE (replies), RANGE / TEXTURE (scans)."""
 
     drop_reply: Trigger = field(default_factory=Trigger)
     delay_reply: Trigger = field(default_factory=Trigger)
@@ -195,9 +194,9 @@ class DigitizerDevice:
     def _close_master(self) -> None:
         """Hang up the line (only the reader thread and stop() call this)."""
         with self._write_lock:
-            if self._master >= 0:
-                os.close(self._master)
-                self._master = -1
+            fd, self._master = self._master, -1
+            if fd >= 0:
+                os.close(fd)
 
     def _send(self, payload: str, event: str) -> None:
         """Write one line, subject to the reply faults."""

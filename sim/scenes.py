@@ -21,6 +21,16 @@ VASE_FILLET_Z = 0.004  # height of the rounded rims between the vase's side and 
 
 
 @dataclass(frozen=True)
+class Ellipsoid:
+    """An exact ellipsoid: points c + R diag(axes) u with |u| = 1; `first_face` is one of its mesh faces."""
+
+    centre: tuple[float, float, float]
+    axes: tuple[float, float, float]
+    rotation: np.ndarray   # [3, 3]
+    first_face: int        # a face of this component in Scene.mesh (for the material lookup)
+
+
+@dataclass(frozen=True)
 class Scene:
     """A test object: geometry in world metres (z up) and its ground-truth reflectance."""
 
@@ -34,6 +44,8 @@ class Scene:
     # exact surface of revolution behind a faceted mesh: (r(z), z_lo, z_hi); hits with z_lo <= z <= z_hi are
     # moved onto it radially and shaded with its exact normal, so range and shading match the smooth body
     revolution: tuple[Callable[[np.ndarray], np.ndarray], float, float] | None = None
+    # exact ellipsoids behind a mesh of icospheres: the renderer intersects these instead of the mesh
+    ellipsoids: tuple[Ellipsoid, ...] = ()
 
     def vertex_normals(self) -> np.ndarray:
         """Unit area-weighted outward vertex normals, shared across vertices at the same position."""
@@ -348,6 +360,11 @@ def _vgroove_scene() -> Scene:
 # ---------------------------------------------------------------- duck
 
 
+def _pitch(pitch_deg: float) -> np.ndarray:
+    """Rotation about y by -pitch (positive lifts +x), 3x3."""
+    return trimesh.transformations.rotation_matrix(-np.radians(pitch_deg), [0, 1, 0])[:3, :3]
+
+
 def _ellipsoid(
     centre: tuple[float, float, float], axes: tuple[float, float, float], subdivisions: int, pitch_deg: float = 0.0
 ) -> trimesh.Trimesh:
@@ -359,19 +376,28 @@ def _ellipsoid(
     return mesh
 
 
+_DUCK = [  # centre, axes, icosphere subdivisions, pitch (deg), material id (0 plumage, 1 beak and legs)
+    ((-0.01, 0.0, 0.125), (0.095, 0.065, 0.055), 4, 0.0, 0),  # body
+    ((0.045, 0.0, 0.235), (0.045, 0.045, 0.045), 4, 0.0, 0),  # head
+    ((0.04, 0.0, 0.185), (0.032, 0.030, 0.050), 3, -20.0, 0),  # neck
+    ((-0.105, 0.0, 0.150), (0.035, 0.030, 0.014), 3, -30.0, 0),  # tail
+    ((0.100, 0.0, 0.228), (0.035, 0.018, 0.009), 3, -8.0, 1),  # beak
+    ((0.0, 0.030, 0.050), (0.010, 0.010, 0.042), 3, 0.0, 1),  # left leg
+    ((0.0, -0.030, 0.050), (0.010, 0.010, 0.042), 3, 0.0, 1),  # right leg
+    ((0.015, 0.030, 0.014), (0.026, 0.014, 0.006), 3, 0.0, 1),  # left foot
+    ((0.015, -0.030, 0.014), (0.026, 0.014, 0.006), 3, 0.0, 1),  # right foot
+]
+
+
 def _duck_parts() -> list[tuple[trimesh.Trimesh, int]]:
     """The duck's components facing +x and their material ids (0 plumage, 1 beak and legs)."""
-    return [
-        (_ellipsoid((-0.01, 0.0, 0.125), (0.095, 0.065, 0.055), 4), 0),  # body
-        (_ellipsoid((0.045, 0.0, 0.235), (0.045, 0.045, 0.045), 4), 0),  # head
-        (_ellipsoid((0.04, 0.0, 0.185), (0.032, 0.030, 0.050), 3, pitch_deg=-20.0), 0),  # neck
-        (_ellipsoid((-0.105, 0.0, 0.150), (0.035, 0.030, 0.014), 3, pitch_deg=-30.0), 0),  # tail
-        (_ellipsoid((0.100, 0.0, 0.228), (0.035, 0.018, 0.009), 3, pitch_deg=-8.0), 1),  # beak
-        (_ellipsoid((0.0, 0.030, 0.050), (0.010, 0.010, 0.042), 3), 1),  # left leg
-        (_ellipsoid((0.0, -0.030, 0.050), (0.010, 0.010, 0.042), 3), 1),  # right leg
-        (_ellipsoid((0.015, 0.030, 0.014), (0.026, 0.014, 0.006), 3), 1),  # left foot
-        (_ellipsoid((0.015, -0.030, 0.014), (0.026, 0.014, 0.006), 3), 1),  # right foot
-    ]
+    return [(_ellipsoid(c, a, sub, pitch_deg=p), lab) for c, a, sub, p, lab in _DUCK]
+
+
+def _duck_ellipsoids(parts: list[tuple[trimesh.Trimesh, int]]) -> tuple[Ellipsoid, ...]:
+    """The exact ellipsoids of the duck, each pointing at its first face in the concatenated mesh."""
+    first = np.cumsum([0] + [len(m.faces) for m, _ in parts])[:-1]
+    return tuple(Ellipsoid(c, a, _pitch(p), int(f)) for (c, a, _s, p, _lab), f in zip(_DUCK, first, strict=True))
 
 
 def _duck_scene() -> Scene:
@@ -389,6 +415,7 @@ def _duck_scene() -> Scene:
         smooth_normals=True,
         convex=False,
         material=_labelled_material(labels, rho_d, rho_s, np.array([0.12, 0.05])),
+        ellipsoids=_duck_ellipsoids(parts),
     )
 
 

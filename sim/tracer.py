@@ -29,7 +29,8 @@ class SceneTracer:
     def __init__(self, scene: Scene, threads: int = 2) -> None:
         self.scene = scene
         self.sphere = scene.sphere
-        self._caster = None if scene.sphere else RayCaster(scene.mesh.vertices, scene.mesh.faces, threads)
+        analytic = scene.sphere is not None or bool(scene.ellipsoids)
+        self._caster = None if analytic else RayCaster(scene.mesh.vertices, scene.mesh.faces, threads)
         self._vn = scene.vertex_normals() if scene.smooth_normals else None
         self.scale = float(np.ptp(scene.mesh.bounds, axis=0).max())
         self.rays_cast = 0  # every ray sent, first-hit and occlusion alike (for rays/s figures)
@@ -48,7 +49,13 @@ class SceneTracer:
         d = np.asarray(dirs, np.float64).reshape(-1, 3)
         n = len(o)
         self.rays_cast += n
-        if self.sphere is not None:
+        if self.scene.ellipsoids:
+            t, ng, prim = _ellipsoid_hits(self.scene.ellipsoids, o, d, 1e-9 * self.scale)
+            hit = np.isfinite(t)
+            pts = o + np.where(hit, t, 0.0)[:, None] * d
+            bary = np.zeros((n, 2))
+            ns = ng
+        elif self.sphere is not None:
             t0, t1 = self._sphere_roots(o, d)
             t_min = 1e-12 * self.scale
             t = np.where(t0 > t_min, t0, np.where(t1 > t_min, t1, np.inf))
@@ -84,6 +91,9 @@ class SceneTracer:
         d = np.asarray(dirs, np.float64).reshape(-1, 3)
         tm = np.broadcast_to(np.asarray(tmax, np.float64), (len(o),))
         self.rays_cast += len(o)
+        if self.scene.ellipsoids:
+            t, _, _ = _ellipsoid_hits(self.scene.ellipsoids, o, d, 1e-9 * self.scale)
+            return t < tm
         if self.sphere is None:
             return self._caster.occluded(o, d, tm)
         t0, t1 = self._sphere_roots(o, d)
@@ -110,3 +120,29 @@ def _onto_revolution(rev: tuple, points: np.ndarray, normals: np.ndarray, hit: n
     pts[on, :2] = radius(z)[:, None] * e_r
     nrm[on] = normalize(np.column_stack([e_r, -slope]))
     return pts, nrm
+
+
+def _ellipsoid_hits(ellipsoids: tuple, o: np.ndarray, d: np.ndarray, t_min: float):
+    """Nearest hit beyond t_min over exact ellipsoids: t [N] (inf on a miss), unit normals [N, 3], prim [N]."""
+    n = len(o)
+    best = np.full(n, np.inf)
+    normal = np.zeros((n, 3))
+    prim = np.full(n, -1, np.int64)
+    for e in ellipsoids:
+        rot, axes = np.asarray(e.rotation), np.asarray(e.axes)
+        ou = ((o - np.asarray(e.centre)) @ rot) / axes          # ray in the ellipsoid's unit-sphere frame
+        du = (d @ rot) / axes
+        a = dot(du, du)
+        b = dot(ou, du)
+        disc = b * b - a * (dot(ou, ou) - 1.0)
+        s = np.sqrt(np.maximum(disc, 0.0))
+        t0, t1 = (-b - s) / a, (-b + s) / a
+        t = np.where(t0 > t_min, t0, np.where(t1 > t_min, t1, np.inf))
+        t = np.where(disc >= 0, t, np.inf)
+        closer = t < best
+        if closer.any():
+            best = np.where(closer, t, best)
+            pu = ou[closer] + t[closer, None] * du[closer]
+            normal[closer] = normalize((pu / axes) @ rot.T)
+            prim[closer] = e.first_face
+    return best, normal, prim

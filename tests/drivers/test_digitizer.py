@@ -265,6 +265,11 @@ def test_ctrl_c_in_progress_callback_aborts_and_lamps_go_off(
     assert wire_lamps() == []
 
 
+def test_constructed_from_a_port_path(lab: SimLab) -> None:
+    with Digitizer(DigitizerConfig(timeout=0.5), port=lab.serial_port) as dig:
+        assert dig.config.port == lab.serial_port and dig.status().state == "IDLE"
+
+
 def test_missing_port_is_disconnected_naming_it() -> None:
     with pytest.raises(Disconnected) as err:
         Digitizer(DigitizerConfig(port="/dev/ttyNOPE-refscan"))

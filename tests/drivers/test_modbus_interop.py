@@ -1,9 +1,8 @@
-"""Interoperability: LampBank against a minimal Modbus TCP server written here from the spec, on raw sockets.
+"""Interoperability: LampBank against a minimal Modbus TCP server written here from the spec, on raw sockets."""
 
-Modbus Application Protocol v1.1b3 / Messaging on TCP/IP v1.0b: MBAP header (transaction id, protocol id 0,
-length, unit id) then the PDU. FC 1 read coils, FC 5 write single coil (0xFF00 / 0x0000), FC 15 write multiple
-coils; coils pack LSB first; an exception answers fc | 0x80 with a code byte.
-"""
+# Modbus Application Protocol v1.1b3 / Messaging on TCP/IP v1.0b: MBAP header (transaction id, protocol id 0,
+# length, unit id) then the PDU. FC 1 read coils, FC 5 write single coil (0xFF00 / 0x0000), FC 15 write multiple
+# coils; coils pack LSB first; an exception answers fc | 0x80 with a code byte.
 
 from __future__ import annotations
 

@@ -117,7 +117,7 @@ def test_texture_scan_renders_the_lamps_on(device: DigitizerDevice, lamps: LampS
 
 
 def test_busy_while_scanning_and_abort(device: DigitizerDevice, client: Client) -> None:
-    device.scan_seconds = 1.0
+    device.scan_seconds = 5.0
     assert client.ask("SCAN RANGE") == "ACK 1 RANGE"
     assert client.read() == "PROG 1 0"
     assert client.ask("STAT?") == "STAT BUSY 1 RANGE 0"
