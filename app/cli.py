@@ -16,6 +16,7 @@ from app.pipeline import estimate_session, load_estimation_config, parse_methods
 from app.progress import ProgressBar
 from app.session import Session
 from app.simulate import SimOptions, parse_lamps, simulate_session
+from estimation.planner import CLASSIFICATIONS, PLANNERS
 from sim.scenes import SCENE_NAMES
 
 
@@ -65,8 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rows", type=int, help="image rows for --scene (default: the rig's)")
     p.add_argument("--cols", type=int, help="image columns for --scene (default: the rig's)")
     p.add_argument("--config", help="estimation TOML (default configs/estimation.toml, section [planner])")
-    p.add_argument("--planner", choices=("paper", "uncertainty"), help="default: the config's planner.method")
-    p.add_argument("--classify", choices=("paper", "model"), help="default: the config's planner.classify")
+    p.add_argument("--planner", choices=PLANNERS, help="default: the config's planner.method")
+    p.add_argument("--classify", choices=CLASSIFICATIONS, help="default: the config's planner.classify")
     p.add_argument("--shadows", choices=("auto", "on", "off"), default="auto",
                    help="shadow rays: auto skips them on a convex surface")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -18,7 +18,7 @@ import numpy as np
 from app.config import configs_dir, rig_for
 from app.session import Session
 from estimation.classify import model_classes
-from estimation.observe import observation_geometry
+from estimation.observe import Observations, observation_geometry
 from estimation.planner import (
     PlannerConfig,
     Selection,
@@ -101,6 +101,39 @@ def _sd_summary(sd: np.ndarray) -> dict:
             for k, p in enumerate(PARAMS)} if len(sd) else {}
 
 
+def _geometry_report(obs: Observations, rig: RigConfig, n_points: int) -> dict:
+    """Size, points and what the shadow test did."""
+    return {"size": [rig.n_rows, rig.n_cols], "surface_pixels": n_points, "observed_points": len(obs.pixels),
+            "candidate_lamps": len(obs.lamps), "shadows_skipped": obs.shadows_skipped,
+            "shadow_rays": obs.shadow_rays, "shadowed_observations": int(obs.shadowed.sum())}
+
+
+def _selection_report(adopted: Selection, rule: Selection, lamps: np.ndarray, cfg: PlannerConfig) -> dict:
+    """The adopted lamps, their Table 1 row, the threshold and the per-pick curves."""
+    n = max(adopted.n_points, 1)
+    return {
+        "planner": cfg.method, "classify": cfg.classify, "selected": lamps.tolist(), **_row(adopted),
+        "table1": format_table1_row(table1_row(adopted)),
+        "threshold": {"stop_fraction": cfg.stop_fraction, "specular_all60_points": rule.specular_all,
+                      "th_points": rule.threshold, "diffuse_min_gain": cfg.diffuse_min_gain},
+        "curve": {"kinds": list(adopted.kinds), "gains": adopted.gains.tolist(),
+                  "diffuse": [_rounded(v / n) for v in adopted.diffuse],
+                  "specular": [_rounded(v / n) for v in adopted.specular]},
+    }
+
+
+def _classes_report(classes: dict[str, np.ndarray], rows: np.ndarray, obs: Observations, cfg: PlannerConfig,
+                    n_points: int) -> dict:
+    """Coverage of the adopted lamps under both classifications; facing points without a diffuse-only one."""
+    return {
+        "coverage_by_classification": {name: {k: _rounded(v) for k, v in coverage_of(c, rows, cfg, n_points).items()}
+                                       for name, c in classes.items()},
+        "no_diffuse_facing": no_diffuse_facing(classes["paper"], obs.cos_v, cfg.facing_deg),
+        "no_diffuse_facing_model": no_diffuse_facing(classes["model"], obs.cos_v, cfg.facing_deg),
+        "model_bounds": dataclasses.asdict(cfg.model),
+    }
+
+
 def plan_range(range_image: np.ndarray, rig: RigConfig, cfg: PlannerConfig, shadows: bool | None = None,
                want_sd: bool = False) -> PlanOutcome:
     """Plan from a range image: observation geometry, classes, the configured planner, the report."""
@@ -114,33 +147,15 @@ def plan_range(range_image: np.ndarray, rig: RigConfig, cfg: PlannerConfig, shad
     cls = classes[cfg.classify]
     rule = greedy_select(cls, cfg, n_points)
     t["select"] = time.perf_counter()
-    factors = observation_factors(obs, rig.sensor, cfg.uncertainty) if (want_sd or cfg.method == "uncertainty") \
-        else None
+    need_factors = want_sd or cfg.method == "uncertainty"
+    factors = observation_factors(obs, rig.sensor, cfg.uncertainty) if need_factors else None
     unc = greedy_uncertainty(factors, obs.lamps, cfg.uncertainty) if cfg.method == "uncertainty" else None
     rows = unc.rows if unc is not None else rule.rows
     adopted = selection_of(cls, rows, cfg, n_points) if unc is not None else rule
     sd = predicted_sd(factors, rows, cfg.uncertainty) if factors is not None else None
     t["uncertainty"] = time.perf_counter()
-    lamps = obs.lamps[rows]
-    report = {
-        "planner": cfg.method, "classify": cfg.classify,
-        "selected": lamps.tolist(),
-        **_row(adopted),
-        "table1": format_table1_row(table1_row(adopted)),
-        "threshold": {"stop_fraction": cfg.stop_fraction, "specular_all60_points": rule.specular_all,
-                      "th_points": rule.threshold, "diffuse_min_gain": cfg.diffuse_min_gain},
-        "curve": {"kinds": list(adopted.kinds), "gains": adopted.gains.tolist(),
-                  "diffuse": [_rounded(v / max(n_points, 1)) for v in adopted.diffuse],
-                  "specular": [_rounded(v / max(n_points, 1)) for v in adopted.specular]},
-        "size": [rig.n_rows, rig.n_cols], "surface_pixels": n_points, "observed_points": len(obs.pixels),
-        "candidate_lamps": len(obs.lamps),
-        "shadows_skipped": obs.shadows_skipped, "shadow_rays": obs.shadow_rays,
-        "shadowed_observations": int(obs.shadowed.sum()),
-        "coverage_by_classification": {name: {k: _rounded(v) for k, v in coverage_of(c, rows, cfg, n_points).items()}
-                                       for name, c in classes.items()},
-        "no_diffuse_facing": no_diffuse_facing(obs.cls, obs.cos_v, cfg.facing_deg),
-        "model_bounds": dataclasses.asdict(cfg.model),
-    }
+    report = {**_selection_report(adopted, rule, obs.lamps[rows], cfg), **_geometry_report(obs, rig, n_points),
+              **_classes_report(classes, rows, obs, cfg, n_points)}
     if unc is not None:
         report["uncertainty"] = {
             "prior": dataclasses.asdict(cfg.uncertainty), "scores": [_rounded(s / unc.scores[0]) for s in unc.scores],
@@ -200,7 +215,7 @@ def log_fields(report: dict) -> dict:
 
 def format_report(report: dict) -> str:
     """Human-readable lines: the lamps, the Table 1 row and what was skipped or cannot be covered."""
-    f = report["no_diffuse_facing"]
+    f, fm = report["no_diffuse_facing"], report["no_diffuse_facing_model"]
     shadows = ("skipped (convex surface: no concave vertex)" if report["shadows_skipped"]
                else f"{report['shadow_rays']:,} rays, {report['shadowed_observations']:,} observations shadowed")
     lines = [
@@ -212,7 +227,8 @@ def format_report(report: dict) -> str:
         f"{report['surface_pixels']:,} surface pixels",
         f"shadow rays: {shadows}",
         f"facing the camera (theta_v <= {f['facing_deg']:g} deg) with no diffuse-only observation at the paper's "
-        f"theta_th1: {f['points']:,} of {f['facing_points']:,} ({100 * f['fraction']:.1f}%)",
+        f"theta_th1: {f['points']:,} of {f['facing_points']:,} ({100 * f['fraction']:.1f}%); with model classes: "
+        f"{fm['points']:,} ({100 * fm['fraction']:.1f}%)",
     ]
     for name, c in report["coverage_by_classification"].items():
         lines.append(f"coverage by {name} classes: diffuse {100 * c['diffuse_coverage']:.1f}% "

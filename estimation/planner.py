@@ -56,6 +56,11 @@ class PlannerConfig:
     model: ModelClassConfig = field(default_factory=ModelClassConfig)
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
 
+    def __post_init__(self) -> None:
+        _check_fields("planner", self, _SPEC)
+        _check_fields("planner.model", self.model, _MODEL_SPEC)
+        _check_fields("planner.uncertainty", self.uncertainty, _UNC_SPEC)
+
 
 @dataclass(frozen=True)
 class Selection:
@@ -317,6 +322,12 @@ def _value(key: str, value: object, kind: type, ok, expected: str) -> object:
     if not good or not ok(value):
         raise ConfigError(f"estimation config: {key} = {value!r} is invalid; expected {expected}")
     return value
+
+
+def _check_fields(prefix: str, obj: object, spec: dict) -> None:
+    """Validate the fields of a config dataclass against its spec (ConfigError naming the key)."""
+    for key, (kind, ok, expected) in spec.items():
+        _value(f"{prefix}.{key}", getattr(obj, key), kind, ok, expected)
 
 
 def _table(prefix: str, table: object, spec: dict, subtables: tuple[str, ...] = ()) -> dict:
