@@ -36,6 +36,7 @@ def sphere_closed_form(rig, lamps):
         h = (ldir + v) / np.linalg.norm(ldir + v, axis=-1, keepdims=True)
         tr = np.arccos(np.clip(np.sum(n * h, -1), -1, 1))
         lit = hit & (cd > 0) & (cv > 0)
+        cv = np.where(lit, cv, 1.0)
         val = (1 / dist**2)[..., None] * (rho_d / np.pi * cd[..., None]
                                           + rho_s * np.exp(-tr**2 / (2 * sigma**2))[..., None] / cv[..., None])
         out += np.where(lit[..., None], val, 0)
