@@ -47,6 +47,8 @@ class PlanOutcome:
     extended: Selection            # the paper rule continued past its stop (dashed in Fig. 8)
     scores: np.ndarray | None      # uncertainty planner: normalised score after 0..m picks
     sd_map: np.ndarray | None      # [n_rows, n_cols, 3] predicted sd of (rho_d, rho_s, sigma), NaN off-surface
+    classes: np.ndarray | None = None     # [P, N] the pixel classes planned with (rows = candidates)
+    candidates: np.ndarray | None = None  # [P] lamp index of each row of classes
 
 
 # ---------------------------------------------------------------- configuration and sources
@@ -168,7 +170,27 @@ def plan_range(range_image: np.ndarray, rig: RigConfig, cfg: PlannerConfig, shad
     scores = None if unc is None else unc.scores / unc.scores[0]
     sd_map = None if sd is None else sd_image(obs.pixels, sd, (rig.n_rows, rig.n_cols))
     return PlanOutcome(report=report, selection=adopted, extended=extend_selection(cls, rule, cfg),
-                       scores=scores, sd_map=sd_map)
+                       scores=scores, sd_map=sd_map, classes=cls, candidates=obs.lamps)
+
+
+def replan(outcome: PlanOutcome, lamps: list[int], cfg: PlannerConfig) -> PlanOutcome:
+    """The outcome for an operator's own lamp list (in its order): coverage recomputed from the planned classes."""
+    if outcome.classes is None or outcome.candidates is None:
+        raise ValueError("plan: this plan keeps no pixel classes, so its lamps cannot be edited")
+    row_of = {int(p): k for k, p in enumerate(outcome.candidates)}
+    unknown = [p for p in lamps if p not in row_of]
+    if unknown:
+        raise ValueError(f"plan: lamps {unknown} are not among the candidate lamps")
+    rows = np.asarray([row_of[p] for p in lamps], np.int64)
+    n = outcome.selection.n_points
+    sel = selection_of(outcome.classes, rows, cfg, n)
+    report = {**outcome.report, **_selection_report(sel, outcome.selection, np.asarray(lamps, np.int64), cfg),
+              "edited": True}
+    report["threshold"] = outcome.report.get("threshold", report["threshold"])
+    report["coverage_by_classification"] = {cfg.classify: {k: _rounded(v) for k, v in
+                                                           coverage_of(outcome.classes, rows, cfg, n).items()}}
+    return dataclasses.replace(outcome, report=report, selection=sel,
+                               extended=selection_of(outcome.classes, rows[:0], cfg, n), scores=None)
 
 
 def plan_source(session: str | None, scene: str | None, *, config: str | None = None, rig: str | None = None,
@@ -245,7 +267,7 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _png_path(path: str | Path) -> Path:
+def png_path(path: str | Path) -> Path:
     """A .png output path, or ValueError."""
     path = Path(path)
     if path.suffix.lower() != ".png":
@@ -259,15 +281,24 @@ def plot_coverage(outcome: PlanOutcome, path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    path = png_path(path)
+    fig = plt.figure(figsize=(13 if outcome.scores is not None else 9, 4))
+    draw_coverage(fig, outcome)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def draw_coverage(fig, outcome: PlanOutcome) -> None:
+    """Draw Fig. 8's coverage curves (and the uncertainty score, if any) into a matplotlib Figure."""
     from matplotlib.ticker import MaxNLocator
 
-    path = _png_path(path)
     sel, ext, rep = outcome.selection, outcome.extended, outcome.report
     n = max(sel.n_points, 1)
     panels = [("(a) diffuse reflectance rho_d", sel.diffuse, sel.diffuse_all),
               ("(b) specular reflectance rho_s and roughness sigma", sel.specular, sel.specular_all)]
-    fig, axes = plt.subplots(1, 3 if outcome.scores is not None else 2, figsize=(13 if outcome.scores is not None
-                                                                                 else 9, 4), squeeze=False)
+    axes = fig.subplots(1, 3 if outcome.scores is not None else 2, squeeze=False)
     rule_ext = {"(a)": ext.diffuse, "(b)": ext.specular}
     m0 = len(sel.rows)
     for ax, (title, curve, best) in zip(axes[0], panels, strict=False):
@@ -295,9 +326,6 @@ def plot_coverage(outcome: PlanOutcome, path: str | Path) -> Path:
     fig.suptitle(f"{_source_name(rep)}: {rep['table1']} (lamps(full diffuse), diffuse, specular, specular all 60)",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def plot_sd_map(outcome: PlanOutcome, path: str | Path) -> Path:
@@ -308,7 +336,7 @@ def plot_sd_map(outcome: PlanOutcome, path: str | Path) -> Path:
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
 
-    path = _png_path(path)
+    path = png_path(path)
     if outcome.sd_map is None:
         raise ValueError("plot: no predicted standard deviation was computed")
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))

@@ -133,8 +133,8 @@ def specular_pick(
 
 
 def next_pick(
-    kind: str, is_diff: np.ndarray, is_both: np.ndarray, n_diff: np.ndarray, n_both: np.ndarray,
-    g_d: np.ndarray, g_s: np.ndarray, available: np.ndarray, cfg: PlannerConfig, th: int,
+    kind: str, is_both: np.ndarray, n_both: np.ndarray, g_d: np.ndarray, g_s: np.ndarray, available: np.ndarray,
+    cfg: PlannerConfig, th: int,
 ) -> int | None:
     """The row a pick of this kind takes (DIFFUSE: largest gain >= diffuse_min_gain; SPECULAR: specular_pick)."""
     if kind == SPECULAR:
@@ -189,7 +189,7 @@ def greedy_select(
         turn = (DIFFUSE, SPECULAR) if len(rows) % 2 == 0 else (SPECULAR, DIFFUSE)
         row, kind = None, DIFFUSE
         for kind in turn:
-            row = next_pick(kind, is_diff, is_both, n_diff, n_both, g_d, g_s, ~chosen, cfg, th)
+            row = next_pick(kind, is_both, n_both, g_d, g_s, ~chosen, cfg, th)
             if row is not None:
                 break
         if row is None:
