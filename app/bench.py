@@ -129,20 +129,39 @@ def simulated_bench_session(out: Path, rig: RigConfig, scene: str, n_lamps: int,
 
 
 def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps: int = 12, repeat: int = 3,
-                   methods: tuple[str, ...] | None = None, spp: int = 16, bounces: int = 3) -> dict:
-    """Per-stage seconds (medians of `repeat`) and errors of each available method on a simulated session."""
+                   methods: tuple[str, ...] | None = None, spp: int = 16, bounces: int = 3,
+                   rays: tuple[int, ...] = (), photons: tuple[int, ...] = ()) -> dict:
+    """Per-stage seconds (medians of `repeat`) and errors of each available method on a simulated session.
+
+    Method II's form-factor cache is off, so every run pays for its rays. rays: also run method II alone at
+    each of these rays_per_patch (error against run time, `radiosity_rays` in the result). photons: also run
+    method III at each of these photon counts per lamp, from method II (`photon_counts` in the result).
+    """
+    import dataclasses
+
     from app.pipeline import METHODS, estimate_session, load_estimation_config
 
     methods = tuple(methods or METHODS)
     cfg = load_estimation_config()
+    cfg = dataclasses.replace(cfg, radiosity=dataclasses.replace(cfg.radiosity, cache=False))
     with tempfile.TemporaryDirectory(prefix="refscan-bench-") as tmp:
         t0 = time.perf_counter()
         session = simulated_bench_session(Path(tmp) / "session", rig.with_size(size, size), scene, n_lamps, spp,
                                           bounces)
         sim_s = time.perf_counter() - t0
         runs = [estimate_session(session, methods, cfg) for _ in range(repeat)]
+        sweep = {k: [estimate_session(session, ["radiosity"], dataclasses.replace(
+            cfg, radiosity=dataclasses.replace(cfg.radiosity, rays_per_patch=k)))["radiosity"] for _ in range(repeat)]
+            for k in rays}
+        photon_runs = {k: [estimate_session(session, ["radiosity", "photon"], dataclasses.replace(
+            cfg, photon=dataclasses.replace(cfg.photon, photons=k)))["photon"] for _ in range(repeat)]
+            for k in photons}
     out = {"scene": scene, "size": f"{size}x{size}", "lamps": runs[0][methods[0]]["lamps"], "repeat": repeat,
            "simulate_s": round(sim_s, 2), "methods": {}}
+    if sweep:
+        out["radiosity_rays"] = {str(k): ray_sweep_entry(reps) for k, reps in sweep.items()}
+    if photon_runs:
+        out["photon_counts"] = {str(k): photon_sweep_entry(reps) for k, reps in photon_runs.items()}
     for m in methods:
         stages = runs[0][m]["wall_s"]
         med = {k: round(statistics.median(r[m]["wall_s"][k] for r in runs), 4) for k in stages}
@@ -157,6 +176,28 @@ def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps
     return out
 
 
+def ray_sweep_entry(reports: list[dict]) -> dict:
+    """Medians of method II's time (total, form factors) and its errors at one ray count."""
+    te = (reports[0].get("truth_error") or {}).get("estimated") or {}
+    return {"total_s": round(statistics.median(r["wall_s"]["total"] for r in reports), 3),
+            "form_factors_s": round(statistics.median(r["wall_s"]["form_factors"] for r in reports), 3),
+            "rays": reports[0]["form_factors"]["rays"],
+            "rho_d_mean_rel": te.get("rho_d", {}).get("mean_rel"),
+            "image_relative_rmse": reports[0]["image_error"]["relative_rmse"]}
+
+
+def photon_sweep_entry(reports: list[dict]) -> dict:
+    """Medians of method III's own time (tracing, iterations; its initial values come from II) and its errors."""
+    te = (reports[0].get("truth_error") or {}).get("estimated") or {}
+    own = [r["wall_s"]["method_total"] - r["wall_s"].get("initial", 0.0) for r in reports]
+    return {"photon_s": round(statistics.median(own), 3),
+            "trace_s": round(statistics.median(r["wall_s"].get("photon_trace", 0.0) for r in reports), 3),
+            "iterations": reports[0].get("iterations_run", 0), "stored": reports[0].get("photons", {}).get("stored"),
+            "rho_d_mean_rel": te.get("rho_d", {}).get("mean_rel"),
+            "image_mean": reports[0]["image_error"]["mean"],
+            "image_relative_rmse": reports[0]["image_error"]["relative_rmse"]}
+
+
 def format_estimate(result: dict) -> str:
     """Human-readable lines for bench_estimate's result."""
     lines = [f"estimation: {result['scene']} {result['size']}, {len(result['lamps'])} captures, "
@@ -169,4 +210,14 @@ def format_estimate(result: dict) -> str:
         lines.append(f"  {m}: total {w['total']:.2f} s, method {w['method_total']:.2f} s ({stages}); image error "
                      f"mean {img['mean']:.2f} var {img['variance']:.2f} rel RMSE {100 * img['relative_rmse']:.2f}%;"
                      f" truth (estimated pixels) {errs}")
+    for k, r in result.get("radiosity_rays", {}).items():
+        rho = "" if r["rho_d_mean_rel"] is None else f"rho_d error {100 * r['rho_d_mean_rel']:.2f}%, "
+        lines.append(f"  radiosity at {k} rays/patch: total {r['total_s']:.2f} s (form factors "
+                     f"{r['form_factors_s']:.2f} s, {r['rays'] / 1e6:.1f} M rays); {rho}image rel RMSE "
+                     f"{100 * r['image_relative_rmse']:.2f}%")
+    for k, r in result.get("photon_counts", {}).items():
+        rho = "" if r["rho_d_mean_rel"] is None else f"rho_d error {100 * r['rho_d_mean_rel']:.2f}%, "
+        lines.append(f"  photon at {int(k):,} photons/lamp: {r['photon_s']:.2f} s (trace {r['trace_s']:.2f} s, "
+                     f"{r['iterations']} iterations); {rho}image mean {r['image_mean']:.2f}, rel RMSE "
+                     f"{100 * r['image_relative_rmse']:.2f}%")
     return "\n".join(lines)

@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from app import bench, planning
+from app import bench, bench_acquire, planning, quality_cli, scan, scan_cli
 from app.config import rig_for
 from app.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
 from app.progress import ProgressBar
@@ -74,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 8 coverage curves")
     p.add_argument("--sd-map", metavar="FILE.png", help="write the map of predicted standard deviations")
 
+    scan_cli.add_scan_parser(sub)
+    scan_cli.add_sim_lab_parser(sub)
+    quality_cli.add_parsers(sub)
+
     p = sub.add_parser("demo", help="run the main job on the simulated default")
     p.add_argument("--out", help="where to write the demo session (default: a new folder under ./refscan-demo)")
 
@@ -82,9 +86,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan", action="store_true", help="the lamp planner on every scene at 256x256")
     p.add_argument("--json", action="store_true", help="one JSON document")
     p.add_argument("--estimate", action="store_true", help="the estimation methods on a simulated session")
+    p.add_argument("--acquire", action="store_true",
+                   help="acquisition over the simulated lab: a 12-lamp session at 128x128, overhead per lamp")
     p.add_argument("--scene", default="duck", help="scene of the --estimate session (default duck)")
     p.add_argument("--size", type=int, default=256, help="rows and columns of the --estimate session")
     p.add_argument("--repeat", type=int, default=3, help="runs per figure; medians are reported")
+    p.add_argument("--rays", default="", help="with --estimate: also run method II at these rays per patch "
+                   "(e.g. 16,64,256): error against run time")
+    p.add_argument("--photons", default="", help="with --estimate: also run method III at these photon counts "
+                   "per lamp, e.g. 100000,400000,1600000 (error against run time)")
+
+    p = sub.add_parser("gui", help="the operator GUI (PySide6); --screenshot renders one view to a PNG")
+    p.add_argument("session", nargs="?", help="a recorded session to open")
+    p.add_argument("--lab", help="lab TOML (default configs/lab-sim.toml); with --screenshot, connect to it first")
+    p.add_argument("--screenshot", metavar="FILE.png", help="render the window offscreen to a PNG and exit")
+    p.add_argument("--view", default="plan", choices=("range", "plan", "capture", "estimate", "results", "relight"),
+                   help="the view shown in the screenshot (default plan)")
     return ap
 
 
@@ -165,6 +182,9 @@ def cmd_estimate(a: argparse.Namespace) -> int:
 
 def cmd_plan(a: argparse.Namespace) -> int:
     """refscan plan."""
+    for png in (a.plot, a.sd_map):
+        if png:
+            planning.png_path(png)
     outcome = planning.plan_source(a.session, a.scene, config=a.config, rig=a.rig, rows=a.rows, cols=a.cols,
                                    planner=a.planner, classify=a.classify,
                                    shadows={"auto": None, "on": True, "off": False}[a.shadows],
@@ -178,17 +198,13 @@ def cmd_plan(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    """refscan demo: plan, simulate the planned captures of the duck, estimate with every method, print the table."""
+    """refscan demo: scan the duck in the simulated lab (range, plan, planned captures), estimate, print the table."""
     out = Path(a.out) if a.out else Path("refscan-demo") / time.strftime("%Y%m%d-%H%M%S")
-    rig = rig_for(None, 96, 96)
-    plan = planning.plan_range(planning.scene_range("duck", rig), rig, planning.load_planner_config())
-    print(planning.format_report(plan.report))
-    lamps = plan.report["selected"]
-    opts = SimOptions(spp=8, bounces=2, noise="default", seed=1)
-    with ProgressBar(len(lamps), "demo: simulate duck") as bar:
-        session = simulate_session(out, "duck", lamps, rig, opts,
-                                   progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"))
-    session.log("plan", **planning.log_fields(plan.report))
+    setup = scan.prepare(scan.ScanRequest(out=out, scene="duck", rows=96, cols=96, seed=1, spp=8, bounces=2,
+                                          noise="default"))
+    session, acquired = scan.run(setup, scan.ProgressView(), scan_seconds=0.1, progress_steps=2)  # a quick turn
+    if acquired.plan_report is not None:
+        print(planning.format_report(acquired.plan_report))
     print(format_info(Session.open(session.path).info()))
     from app.pipeline import METHODS
     reports = estimate_session(session, list(METHODS), load_estimation_config(),
@@ -198,15 +214,47 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_gui(a: argparse.Namespace) -> int:
+    """refscan gui (imports Qt only when asked)."""
+    from app.gui.launch import run
+
+    return run(a.session, a.lab, a.screenshot, a.view)
+
+
+def parse_counts(text: str, option: str) -> tuple[int, ...]:
+    """'100000,400000' -> (100000, 400000) for a bench sweep option; a bad value is a one-line error."""
+    try:
+        counts = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ValueError(f"{option} must be comma-separated integers, not {text!r}") from None
+    if any(k < 1 for k in counts):
+        raise ValueError(f"{option}: {text!r} has a value below 1")
+    return counts
+
+
+def parse_rays(text: str) -> tuple[int, ...]:
+    """'16,64,256' -> (16, 64, 256) for bench --rays; a bad value is a one-line error."""
+    try:
+        rays = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ValueError(f"--rays must be comma-separated integers, not {text!r}") from None
+    if any(k < 1 for k in rays):
+        raise ValueError(f"--rays: {text!r} has a value below 1")
+    return rays
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
-    """refscan bench: the parts asked for (--sim, --plan, --estimate; all of them when none is given)."""
-    every = not (a.sim or a.plan or a.estimate)
+    """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
+    every = not (a.sim or a.plan or a.estimate or a.acquire)
     result: dict = {"machine": bench.machine()}
     parts = [
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
         ("plan", a.plan, lambda: bench.bench_plan(rig_for(None), repeat=a.repeat), bench.format_plan),
         ("estimate", a.estimate, lambda: bench.bench_estimate(rig_for(None), scene=a.scene, size=a.size,
-                                                              repeat=a.repeat), bench.format_estimate),
+                                                              repeat=a.repeat, rays=parse_rays(a.rays),
+                                                              photons=parse_counts(a.photons, "--photons")),
+         bench.format_estimate),
+        ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
     ]
     for name, asked, run, fmt in parts:
         if asked or every:
@@ -219,7 +267,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "estimate": cmd_estimate, "plan": cmd_plan,
-            "demo": cmd_demo, "bench": cmd_bench}
+            "demo": cmd_demo, "bench": cmd_bench, "scan": scan_cli.cmd_scan, "sim-lab": scan_cli.cmd_sim_lab,
+            "gui": cmd_gui, **quality_cli.COMMANDS}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from estimation.noise import noise_sd
-from estimation.observe import T_BOTH, T_DIFF, Observations
+from estimation.observe import T_BOTH, T_DIFF, Observations, select_points
 from estimation.rig import SensorConfig
 from estimation.states import (
     ESTIMATED,
@@ -31,6 +31,9 @@ from estimation.states import (
     NOTE_MISFIT,
     NOTE_SPECULAR_NOT_DETECTED,
 )
+
+# How far above 1 a diffuse-only albedo may come out (noise) before the point counts as a model misfit.
+RHO_D_SLACK = 0.05
 
 
 class LocalConfigError(ValueError):
@@ -50,6 +53,7 @@ class LocalConfig:
     sigma_grid: int = 24             # profile points of the robust fit
     refine_steps: int = 20           # golden-section steps after the grid
     max_rel_sd_sigma: float = 0.5    # robust: sigma and rho_s trusted when their predicted sd / value is below this
+    max_rel_sd_rho_d: float = 0.1    # robust: ... and rho_d's predicted sd / value in the full model is below this
     rho_s_max: float = 10.0          # upper bound of a believable rho_s (a lobe fitted to noise runs away otherwise)
     lobe_chi2: float = 25.0          # robust: a lobe is detected when it lowers chi^2 by more than this
     max_reduced_chi2: float = 9.0    # robust: a point whose fit leaves chi^2/dof above this is not trusted
@@ -68,6 +72,7 @@ class LocalConfig:
             (self.sigma_grid >= 4, "sigma_grid", ">= 4"),
             (self.refine_steps >= 0, "refine_steps", ">= 0"),
             (self.max_rel_sd_sigma > 0, "max_rel_sd_sigma", "> 0"),
+            (self.max_rel_sd_rho_d > 0, "max_rel_sd_rho_d", "> 0"),
             (self.rho_s_max > 0, "rho_s_max", "> 0"),
             (self.lobe_chi2 >= 0, "lobe_chi2", ">= 0"),
             (self.max_reduced_chi2 > 0, "max_reduced_chi2", "> 0"),
@@ -203,6 +208,22 @@ def specular_two_point(
     return rho_s, sigma, state, notes.astype(np.uint32)
 
 
+def _two_point_at(obs: Observations, radiance: np.ndarray, rho_d: np.ndarray, usable: np.ndarray,
+                  sensor: SensorConfig, cfg: LocalConfig, points: np.ndarray | None,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """specular_two_point on the given points [N] bool (all when None); elsewhere its result without two T_both."""
+    if points is None:
+        return specular_two_point(obs, radiance, rho_d, usable, sensor, cfg)
+    n = radiance.shape[1]
+    rho_s, sigma = np.zeros((n, 3)), np.full(n, cfg.sigma_default)
+    state, notes = np.full(n, NOT_ESTIMABLE, np.uint32), np.zeros(n, np.uint32)
+    idx = np.nonzero(points)[0]
+    if len(idx):
+        rho_s[idx], sigma[idx], state[idx], notes[idx] = specular_two_point(
+            select_points(obs, idx), radiance[:, idx], rho_d[idx], usable[:, idx], sensor, cfg)
+    return rho_s, sigma, state, notes
+
+
 def _nnls2(a11: np.ndarray, a12: np.ndarray, a22: np.ndarray, b1: np.ndarray, b2: np.ndarray, x2_max: float):
     """Solution of the 2x2 normal equations [[a11,a12],[a12,a22]] x = b with x >= 0 and x2 <= x2_max."""
     det = a11 * a22 - a12**2
@@ -266,23 +287,68 @@ class RobustFit:
     lobe_gain: np.ndarray   # [N] chi^2 of the diffuse-only model minus chi^2 of the full model
     chi2: np.ndarray        # [N] chi^2 of the full model
     chi2_diffuse: np.ndarray  # [N] chi^2 of the diffuse-only model
+    sd_kd: np.ndarray       # [N] predicted standard deviation of sum(rho_d / pi) in the full model
 
 
-def robust_fit(
-    obs: Observations, radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
-) -> RobustFit:
-    """Weighted nonlinear least squares of eq. 1 on all usable observations of each point (variable projection)."""
+def _fixed_terms(obs: Observations, radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig) -> _Fixed:
+    """The sigma-independent sums of the weighted problem (weights from the sensor noise model)."""
     e = obs.irradiance.astype(np.float64)
     y = radiance / np.where(usable, e, 1.0)[..., None]                    # radiance per unit E
     var = (radiance_sd(radiance, sensor).mean(axis=-1) / np.where(usable, e, 1.0)) ** 2
     w = np.where(usable, 1.0 / np.maximum(var, 1e-30), 0.0)
     y = np.where(usable[..., None], y, 0.0)
     a = np.maximum(obs.cos_d.astype(np.float64), 0.0)
-    cv = np.maximum(obs.cos_v, 1e-6)
     th = obs.theta_r.astype(np.float64)
     wy = w[..., None] * y
-    fx = _Fixed(w=w, wy=wy, a=a, th2=th**2, cv=cv, a11=np.sum(w * a * a, axis=0),
-                b1=np.einsum("pn,pnc->nc", a, wy), yy=np.sum(wy * y, axis=(0, 2)))
+    return _Fixed(w=w, wy=wy, a=a, th2=th**2, cv=np.maximum(obs.cos_v, 1e-6), a11=np.sum(w * a * a, axis=0),
+                  b1=np.einsum("pn,pnc->nc", a, wy), yy=np.sum(wy * y, axis=(0, 2)))
+
+
+def _diffuse_only(fx: _Fixed) -> tuple[np.ndarray, np.ndarray]:
+    """rho_d/pi [N, 3] (>= 0) and chi^2 [N] of the diffuse-only model."""
+    a11 = fx.a11[:, None]
+    kd0 = np.maximum(fx.b1, 0.0) / np.where(a11 > 0, a11, 1.0)
+    return kd0, fx.yy - np.sum(2 * kd0 * fx.b1 - a11 * kd0**2, axis=1)
+
+
+def diffuse_only_fit(obs: Observations, radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig,
+                     cfg: LocalConfig) -> RobustFit:
+    """The joint fit's diffuse-only model as a RobustFit without a lobe (what it keeps where no lobe is trusted)."""
+    fx = _fixed_terms(obs, radiance, usable, sensor)
+    kd0, chi2_0 = _diffuse_only(fx)
+    n = len(kd0)
+    return RobustFit(kd0, np.zeros_like(kd0), np.full(n, cfg.sigma_default), np.full(n, np.inf), np.full(n, np.inf),
+                     usable.sum(axis=0), kd0, np.zeros(n), chi2_0, chi2_0, np.full(n, np.inf))
+
+
+def partial_robust_fit(obs: Observations, radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig,
+                       cfg: LocalConfig, lobe: np.ndarray) -> RobustFit:
+    """robust_fit where lobe [N] is True, the diffuse-only model elsewhere (a lobe that cannot be measured)."""
+    parts = []
+    for idx, fit in ((np.nonzero(lobe)[0], robust_fit), (np.nonzero(~lobe)[0], diffuse_only_fit)):
+        if len(idx):
+            sub = select_points(obs, idx)
+            parts.append((idx, fit(sub, radiance[:, idx], usable[:, idx], sensor, cfg)))
+    if not parts:
+        return diffuse_only_fit(obs, radiance, usable, sensor, cfg)
+    n = radiance.shape[1]
+    out = {}
+    for f in fields(RobustFit):
+        ref = np.asarray(getattr(parts[0][1], f.name))
+        full = np.zeros((n, *ref.shape[1:]), ref.dtype)
+        for idx, part in parts:
+            full[idx] = getattr(part, f.name)
+        out[f.name] = full
+    return RobustFit(**out)
+
+
+def robust_fit(
+    obs: Observations, radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
+) -> RobustFit:
+    """Weighted nonlinear least squares of eq. 1 on all usable observations of each point (variable projection)."""
+    fx = _fixed_terms(obs, radiance, usable, sensor)
+    a, w, cv = fx.a, fx.w, fx.cv
+    th = obs.theta_r.astype(np.float64)
     n_pts = radiance.shape[1]
 
     def profile(sig: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -308,18 +374,15 @@ def robust_fit(
     better = final <= res[k, np.arange(n_pts)]
     sigma = np.where(better, sigma, grid[k])
     chi2_full, x1, x2 = profile(sigma)
-    sd_sigma, sd_ks = _lobe_sd(sigma, x2, a, th, w, cv)
-    # the diffuse-only model, for the likelihood-ratio test of a lobe
-    a11 = fx.a11[:, None]
-    kd0 = np.maximum(fx.b1, 0.0) / np.where(a11 > 0, a11, 1.0)
-    chi2_0 = fx.yy - np.sum(2 * kd0 * fx.b1 - a11 * kd0**2, axis=1)
+    sd_sigma, sd_ks, sd_kd = _lobe_sd(sigma, x2, a, th, w, cv)
+    kd0, chi2_0 = _diffuse_only(fx)           # the diffuse-only model, for the likelihood-ratio test of a lobe
     lobe_gain = chi2_0 - chi2_full
-    return RobustFit(x1, x2, sigma, sd_sigma, sd_ks, usable.sum(axis=0), kd0, lobe_gain, chi2_full, chi2_0)
+    return RobustFit(x1, x2, sigma, sd_sigma, sd_ks, usable.sum(axis=0), kd0, lobe_gain, chi2_full, chi2_0, sd_kd)
 
 
 def _lobe_sd(sigma: np.ndarray, rho_s: np.ndarray, a: np.ndarray, th: np.ndarray, w: np.ndarray,
-             cv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Newton sd of sigma and of sum(rho_s) from the 3x3 Fisher matrix of (sum kd, sum ks, sigma)."""
+             cv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton sd of sigma, sum(rho_s) and sum(rho_d/pi) from the 3x3 Fisher matrix of (sum kd, sum ks, sigma)."""
     ks = rho_s.sum(axis=1)
     g = np.exp(-0.5 * (th / sigma[None]) ** 2) / cv[None]
     dsig = ks[None] * g * th**2 / sigma[None] ** 3
@@ -336,17 +399,21 @@ def _lobe_sd(sigma: np.ndarray, rho_s: np.ndarray, a: np.ndarray, th: np.ndarray
     def sd(v: np.ndarray) -> np.ndarray:
         return np.where(np.isfinite(v) & (v >= 0), np.sqrt(np.abs(v)), np.inf)
 
-    return sd(cov[:, 2, 2]), sd(cov[:, 1, 1])
+    return sd(cov[:, 2, 2]), sd(cov[:, 1, 1]), sd(cov[:, 0, 0])
 
 
 def estimate_local(
     obs: Observations, images: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
     fill_diffuse: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    specular: np.ndarray | None = None,
 ) -> LocalResult:
     """Method I on all surface points; images are the captured values [P, N, 3] in the order of obs.lamps.
 
     fill_diffuse(rho_d [N,3], state [N]) -> rho_d [N,3] supplies rho_d (3.2 fill) where no T_diff observation
-    gave one, before the diffuse part is subtracted from the T_both observations (eq. 6).
+    gave one, before the diffuse part is subtracted from the T_both observations (eq. 6); NaN where it has
+    nothing to fill from (the paper variant then leaves the lobe there not estimable).
+    specular [N] bool restricts the specular fit to the points where a lobe can be measured
+    (estimation/scene_analysis.py); elsewhere the result is what the full fit gives a point without a lobe.
     """
     radiance = to_radiance(images, sensor)
     usable = usable_observations(obs, images, sensor, cfg.cos_min)
@@ -357,13 +424,25 @@ def estimate_local(
         rho_d, has_d = diffuse_from_tdiff(obs, radiance, usable)
         d_state = np.where(has_d, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
         rho_d_all = fill_diffuse(rho_d, d_state) if fill_diffuse is not None else rho_d
-        rho_s, sigma, s_state, s_notes = specular_two_point(obs, radiance, rho_d_all, usable, sensor, cfg)
+        # eq. 6 needs rho_d: where neither the point nor the fill gives one (NaN from the fill; without a fill,
+        # any point not estimated) the lobe cannot be separated from the diffuse light and is not estimable
+        known = np.isfinite(rho_d_all).all(axis=1) if fill_diffuse is not None else d_state == ESTIMATED
+        points = known if specular is None else known & np.asarray(specular, bool)
+        rho_s, sigma, s_state, s_notes = _two_point_at(obs, radiance, np.nan_to_num(rho_d_all), usable, sensor,
+                                                       cfg, None if points.all() else points)
+        # eq. 5 keeps its value (the paper's method), but an albedo above 1 is noted: light the model cannot explain
+        over = (d_state == ESTIMATED) & (rho_d.max(axis=1) > 1.0 + RHO_D_SLACK)
+        notes = notes | np.where(over, NOTE_MISFIT, 0).astype(np.uint32)
         return LocalResult(rho_d, rho_s, sigma, d_state, s_state, notes | s_notes, np.full(n, np.nan))
-    fit = robust_fit(obs, radiance, usable, sensor, cfg)
+    if specular is None:
+        fit = robust_fit(obs, radiance, usable, sensor, cfg)
+    else:
+        fit = partial_robust_fit(obs, radiance, usable, sensor, cfg, np.asarray(specular, bool))
     ks, sigma, n_obs = fit.ks, fit.sigma, fit.n_obs
     detected = (ks.sum(axis=1) > 0) & (fit.lobe_gain > cfg.lobe_chi2)
     trusted = (detected & (fit.sd_sigma < cfg.max_rel_sd_sigma * sigma)
-               & (fit.sd_ks < cfg.max_rel_sd_sigma * ks.sum(axis=1)) & (n_obs >= 3) & (ks.max(axis=1) < cfg.rho_s_max))
+               & (fit.sd_ks < cfg.max_rel_sd_sigma * ks.sum(axis=1)) & (n_obs >= 3) & (ks.max(axis=1) < cfg.rho_s_max)
+               & (fit.sd_kd < cfg.max_rel_sd_rho_d * fit.kd.sum(axis=1)))
     # a lobe that is not detected, or whose (rho_s, sigma) the data do not pin down, is not kept: the point is
     # explained as diffuse (a wide, weak lobe could otherwise stand in for the albedo)
     rho_d = np.pi * np.where(trusted[:, None], fit.kd, fit.kd_diffuse)
@@ -372,7 +451,15 @@ def estimate_local(
     chi2 = np.where(trusted, fit.chi2, fit.chi2_diffuse)
     dof = 3 * n_obs - np.where(trusted, 7, 3)
     misfit = (dof > 0) & (chi2 > cfg.max_reduced_chi2 * np.maximum(dof, 1))
-    d_state = np.where((n_obs >= 1) & ~misfit, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)
+    # an albedo above 1 (RIG.md: rho_d in 0..1) from the diffuse-only model means light it cannot explain
+    # (a lobe too broad to tell from the diffuse term, or interreflection): the model does not fit
+    misfit |= ~trusted & (rho_d.max(axis=1) > 1.0 + RHO_D_SLACK)
+    # rho_d is trusted only where the diffuse/specular split is settled: a lobe detected but not pinned down
+    # leaves it open (a broad lobe can double the diffuse-only value), and so do fewer than 3 observations
+    # (a lobe cannot be tested) unless every one is diffuse-only by eq. 3 (T_diff)
+    testable = (n_obs >= 3) | ((usable & (obs.cls != T_DIFF)).sum(axis=0) == 0)
+    d_state = np.where((n_obs >= 1) & ~misfit & ~(detected & ~trusted) & testable, ESTIMATED,
+                       NOT_ESTIMABLE).astype(np.uint32)
     near_mirror = (np.where(usable, obs.theta_r, np.inf).min(axis=0) <= math.radians(cfg.detect_theta_deg))
     no_lobe = ~detected & (n_obs >= 2) & near_mirror
     s_state = np.where((trusted | no_lobe) & ~misfit, ESTIMATED, NOT_ESTIMABLE).astype(np.uint32)

@@ -59,3 +59,40 @@ def parameter_errors(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], m
     lobe = masks["sigma"] & (np.nan_to_num(truth["rho_s"]).max(axis=-1) > 0)
     out["sigma"] = _stats(est["sigma"][lobe], truth["sigma"][lobe], 1e-6)
     return out
+
+
+def psnr(captured: np.ndarray, predicted: np.ndarray, peak: float) -> float | None:
+    """10 log10(peak^2 / MSE) in dB over all values given (None when there are none; inf when exact)."""
+    if captured.size == 0 or peak <= 0:
+        return None
+    mse = float(np.mean((captured - predicted) ** 2))
+    return float("inf") if mse == 0 else float(10 * np.log10(peak**2 / mse))
+
+
+def channel_scale(captured: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Per-channel least-squares scale s [3] minimising |captured - s * predicted|^2 (1 where predicted is 0)."""
+    den = np.sum(predicted**2, axis=0)
+    return np.where(den > 0, np.sum(captured * predicted, axis=0) / np.where(den > 0, den, 1.0), 1.0)
+
+
+def heldout_errors(captured: np.ndarray, predicted: np.ndarray, usable: np.ndarray) -> dict:
+    """Prediction error of images not used for estimation, on linear radiance, per lamp and pooled.
+
+    captured, predicted [P, N, 3]; usable [P, N]. mean_abs: mean |c - p| over usable values (all channels);
+    relative_rmse: sqrt(sum (c - p)^2 / sum c^2); psnr: 10 log10(peak^2 / MSE) with peak the largest usable
+    captured value of that lamp (pooled: of all lamps); si_psnr: the same after scaling each channel of the
+    prediction by its least-squares optimal factor (Stanford-ORB's scale-invariant comparison).
+    """
+    def one(c: np.ndarray, q: np.ndarray) -> dict:
+        if c.size == 0:
+            return {"mean_abs": None, "relative_rmse": None, "psnr": None, "si_psnr": None, "scale": None, "n": 0}
+        s = channel_scale(c, q)
+        peak = float(c.max())
+        den = float(np.sum(c**2))
+        return {"mean_abs": float(np.mean(np.abs(c - q))),
+                "relative_rmse": float(np.sqrt(np.sum((c - q) ** 2) / den)) if den > 0 else None,
+                "psnr": psnr(c, q, peak), "si_psnr": psnr(c, q * s, peak), "scale": s.tolist(), "n": int(len(c))}
+
+    per_lamp = [one(captured[p][usable[p]], predicted[p][usable[p]]) for p in range(captured.shape[0])]
+    pooled = one(captured[usable], predicted[usable])
+    return {**pooled, "per_lamp": per_lamp}

@@ -5,6 +5,7 @@ Computed once per session geometry and reused by the planner and every estimator
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +52,22 @@ class Observations:
         if len(rows) == 0:
             raise KeyError(f"lamp {lamp} is not among the observed lamps")
         return int(rows[0])
+
+
+def select_lamps(obs: Observations, rows: np.ndarray) -> Observations:
+    """The observations of a subset of lamps (rows of the [P, N] arrays), everything per point unchanged."""
+    rows = np.asarray(rows, np.int64)
+    return dataclasses.replace(obs, lamps=obs.lamps[rows], irradiance=obs.irradiance[rows], cos_d=obs.cos_d[rows],
+                               theta_r=obs.theta_r[rows], shadowed=obs.shadowed[rows], cls=obs.cls[rows])
+
+
+def select_points(obs: Observations, idx: np.ndarray) -> Observations:
+    """The observations of a subset of points (columns of the [P, N] arrays)."""
+    idx = np.asarray(idx, np.int64)
+    return dataclasses.replace(obs, pixels=obs.pixels[idx], points=obs.points[idx], normals=obs.normals[idx],
+                               view=obs.view[idx], cos_v=obs.cos_v[idx], irradiance=obs.irradiance[:, idx],
+                               cos_d=obs.cos_d[:, idx], theta_r=obs.theta_r[:, idx],
+                               shadowed=obs.shadowed[:, idx], cls=obs.cls[:, idx], interior=obs.interior[idx])
 
 
 def concave_vertices(mesh: GridMesh, tol: float = 1e-3) -> np.ndarray:

@@ -92,6 +92,18 @@ class RayCaster:
             ng[hit] = fn
         return Hits(t=t, prim=prim, u=u, v=v, ng=ng)
 
+    def first_prim(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Triangle index of each ray's nearest hit, -1 on a miss [N] int64 (no distances: about 2x faster)."""
+        o32 = np.ascontiguousarray(origins, dtype=np.float32).reshape(-1, 3)
+        d32 = np.ascontiguousarray(dirs, dtype=np.float32).reshape(-1, 3)
+        prim = np.full(len(o32), -1, np.int64)
+
+        def run(c: slice) -> None:
+            prim[c] = self._scene.run(o32[c], d32[c])
+
+        self._map(run, len(o32))
+        return prim
+
     def occluded(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray | float) -> np.ndarray:
         """True where something lies on the ray before distance tmax (dirs unit) [N] bool."""
         o32 = np.ascontiguousarray(origins, dtype=np.float32).reshape(-1, 3)

@@ -139,7 +139,9 @@ def test_cli_estimate_json_prints_the_report(sessions, capsys):
     assert out["local"]["method"] == "local" and "wall_s" in out["local"]
 
 
-def test_unavailable_and_unknown_methods_are_clear_errors():
+def test_unavailable_and_unknown_methods_are_clear_errors(monkeypatch):
+    from app import pipeline
+    monkeypatch.delitem(pipeline.METHODS, "photon")
     with pytest.raises(PipelineError, match="not available"):
         parse_methods("local,photon")
     with pytest.raises(PipelineError, match="unknown method"):

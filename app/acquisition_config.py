@@ -1,0 +1,59 @@
+"""The [acquisition] table of a lab TOML: image-check limits and the capture retry budget."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from drivers.errors import ConfigError
+
+SECTION = "acquisition"
+
+
+@dataclass(frozen=True)
+class AcquisitionConfig:
+    """How captures are checked and how often a failed texture scan is repeated."""
+
+    black_level: float = 0.25
+    min_lit_fraction: float = 0.01
+    capture_retries: int = 1
+
+    def __post_init__(self) -> None:
+        if not self.black_level >= 0:
+            raise ConfigError(f"{SECTION}.black_level", f"must be >= 0, got {self.black_level}")
+        if not 0 < self.min_lit_fraction <= 1:
+            raise ConfigError(f"{SECTION}.min_lit_fraction", f"must be in (0, 1], got {self.min_lit_fraction}")
+        if self.capture_retries < 0:
+            raise ConfigError(f"{SECTION}.capture_retries", f"must be >= 0, got {self.capture_retries}")
+
+
+def load_acquisition_config(path: str | Path) -> AcquisitionConfig:
+    """[acquisition] of a lab TOML file (missing table = the defaults)."""
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(str(path), f"cannot read: {' '.join(str(exc).split())}") from exc
+    return parse_acquisition_config(data.get(SECTION, {}))
+
+
+def parse_acquisition_config(table: Any) -> AcquisitionConfig:
+    """Validate an [acquisition] table: known keys, numbers where numbers belong."""
+    if not isinstance(table, dict):
+        raise ConfigError(SECTION, "must be a table")
+    kinds = {f.name: f.type for f in fields(AcquisitionConfig)}
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in kinds:
+            raise ConfigError(f"{SECTION}.{key}", f"unknown key (known: {', '.join(kinds)})")
+        values[key] = _typed(value, kinds[key], f"{SECTION}.{key}")
+    return AcquisitionConfig(**values)
+
+
+def _typed(value: Any, kind: Any, key: str) -> Any:
+    """An int or a float (ints accepted for floats), never a bool."""
+    name = kind if isinstance(kind, str) else kind.__name__
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (name == "int" and isinstance(value, float)):
+        raise ConfigError(key, f"expected {'an integer' if name == 'int' else 'a number'}, got {value!r}")
+    return int(value) if name == "int" else float(value)

@@ -1,0 +1,1 @@
+"""The main window's views, one per tab."""

@@ -1,0 +1,64 @@
+"""The GUI's small pure helpers: checklist, time remaining, iteration messages, readable errors, tone mapping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.gui.figures import iteration_series
+from app.gui.imaging import auto_exposure, tone_map
+from app.gui.steps import next_step, session_steps
+from app.gui.views.capture_view import remaining_seconds
+from app.gui.views.estimate_view import parse_iteration
+from app.gui.workers import Aborted, readable
+from drivers.errors import DeviceFault
+
+
+def info(**kw):
+    base = {"planned": [], "held_out": [], "captured": [], "results": [], "range": False, "size": (32, 32)}
+    return {**base, **kw}
+
+
+def test_a_resumed_session_shows_which_steps_are_done():
+    steps = session_steps(info(range=True, planned=[3, 1, 2], captured=[1, 3]))
+    assert [s.done for s in steps] == [True, True, False, False]
+    assert steps[2].detail == "2 of 3 captured"
+    assert next_step(steps) == "next: capture"
+
+
+def test_a_finished_session_is_complete():
+    steps = session_steps(info(range=True, planned=[1], captured=[1], results=["local"]))
+    assert all(s.done for s in steps) and next_step(steps).startswith("session complete")
+
+
+def test_time_remaining_counts_only_this_run_s_captures():
+    assert remaining_seconds(10.0, k=7, n=12, k0=2, percent=0) == pytest.approx(10.0)   # 5 done in 10 s, 5 left
+    assert remaining_seconds(1.0, k=2, n=12, k0=2, percent=0) is None
+
+
+def test_iteration_messages_are_parsed_for_the_live_curve():
+    assert parse_iteration("photon joint iteration 3: relative error 0.09536") == (3, 0.09536)
+    assert parse_iteration("photon: iteration 3/50: error 0.0123 (eq. 14)") == (3, 0.0123)
+    assert parse_iteration("iteration 12 objective=1.5e-3") == (12, 0.0015)
+    assert parse_iteration("form factors: 400 patches") is None
+
+
+def test_iteration_records_with_any_key_names_give_a_curve():
+    t, err, label = iteration_series([{"iteration": 0, "eq14_error": 2.0, "elapsed_s": 0.5},
+                                      {"iteration": 1, "eq14_error": 1.0, "elapsed_s": 0.9}])
+    assert t.tolist() == [0.5, 0.9] and err.tolist() == [2.0, 1.0] and label == "eq14_error"
+
+
+def test_errors_read_as_one_line_naming_the_device():
+    exc = DeviceFault("digitizer (/dev/pts/3)", "texture scan", 50, "SCAN hardware fault")
+    assert readable(exc) == "digitizer (/dev/pts/3): texture scan: error 50: SCAN hardware fault"
+    assert readable(KeyError("x")) == "KeyError: 'x'"
+    assert readable(Aborted()) == "aborted by the operator"
+
+
+def test_tone_mapping_is_clipped_srgb_and_nan_is_black():
+    rad = np.array([[[0.0, 0.5, np.nan], [2.0, 1.0, 0.25]]], np.float32)
+    out = tone_map(rad, 1.0)
+    assert out.dtype == np.uint8 and out[0, 0, 2] == 0 and out[0, 1, 0] == 255
+    assert out[0, 0, 1] == round(0.5 ** (1 / 2.2) * 255)
+    assert auto_exposure(np.full((4, 4, 3), 2.0)) == pytest.approx(0.45)

@@ -1,0 +1,114 @@
+"""The plan view edits by clicking, the re-light view follows the light, the screenshot command writes each view."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from PySide6.QtCore import Qt
+from PySide6.QtGui import QImage
+
+from app.cli import main
+from app.session import Session
+
+
+def opened(make_window, idle, path):
+    """A window showing a recorded session."""
+    w = make_window()
+    w.controller.open_session(path)
+    idle(w)
+    return w
+
+
+def test_clicking_a_lamp_adds_it_and_the_coverage_updates_until_saved(qtbot, make_window, idle, estimated_session):
+    w = opened(make_window, idle, estimated_session)
+    grid, view = w.views.plan.grid, w.views.plan
+    recorded = Session.open(estimated_session).plan
+    before = view.table1.text()
+    extra = next(p for p in range(60) if p not in recorded)
+    qtbot.mouseClick(grid, Qt.MouseButton.LeftButton, pos=grid.lamp_rect(extra).center().toPoint())
+    assert grid.order == [*recorded, extra]
+    assert view.table1.text() != before and "edited, not saved" in view.table1.text()
+    assert Session.open(estimated_session).plan == recorded          # nothing written yet
+    qtbot.mouseClick(view.save_button, Qt.MouseButton.LeftButton)
+    idle(w)
+    assert Session.open(estimated_session).plan == [*recorded, extra]
+    qtbot.mouseClick(grid, Qt.MouseButton.LeftButton, pos=grid.lamp_rect(extra).center().toPoint())
+    qtbot.mouseClick(view.save_button, Qt.MouseButton.LeftButton)
+    idle(w)
+    assert Session.open(estimated_session).plan == recorded
+
+
+def frame_bytes(w) -> bytes:
+    """The re-light pane's current image."""
+    img = w.views.relight.pane.image
+    return bytes(img.constBits()) if img is not None else b""
+
+
+def test_dragging_the_light_re_renders_the_object(qtbot, make_window, idle, estimated_session):
+    w = opened(make_window, idle, estimated_session)
+    pane = w.views.relight.pane
+    qtbot.waitUntil(lambda: pane.image is not None, timeout=10000)
+    first, light0 = frame_bytes(w), w.views.relight.light.copy()
+    qtbot.mousePress(pane, Qt.MouseButton.LeftButton, pos=pane.to_xy(0.9, 0.8).toPoint())
+    qtbot.waitUntil(lambda: frame_bytes(w) != first, timeout=10000)
+    light = w.views.relight.light
+    assert not np.allclose(light, light0)
+    assert light[2] > light0[2]                                        # dragged up: the light rose
+    assert pane.marker == pytest.approx((0.9, 0.8), abs=0.01)
+    assert "frame" in w.views.relight.info.text() and "ms" in w.views.relight.info.text()
+
+
+def test_the_unwrapped_view_renders_the_scan_layout(qtbot, make_window, idle, estimated_session):
+    w = opened(make_window, idle, estimated_session)
+    qtbot.waitUntil(lambda: w.views.relight.pane.image is not None, timeout=10000)
+    w.views.relight.view_combo.setCurrentText("unwrapped")
+    qtbot.waitUntil(lambda: w.views.relight.pane.image.width() == 32, timeout=10000)
+    assert w.views.relight.pane.image.height() == 32
+
+
+@pytest.mark.parametrize("view", ["plan", "capture", "results", "relight"])
+def test_screenshot_command_writes_a_legible_png_of_each_view(estimated_session, tmp_path, view, qapp):
+    out = tmp_path / f"{view}.png"
+    assert main(["gui", str(estimated_session), "--screenshot", str(out), "--view", view]) == 0
+    img = QImage(str(out))
+    assert img.width() >= 1200 and img.height() >= 800
+    small = img.scaled(200, 120)
+    colours = {small.pixel(x, y) for x in range(small.width()) for y in range(small.height())}
+    assert len(colours) > 100                                          # plots and text, not a blank window
+
+
+def test_gui_without_a_display_says_so(monkeypatch, capsys):
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "QT_QPA_PLATFORM"):
+        monkeypatch.delenv(var, raising=False)
+    assert main(["gui"]) == 2
+    assert "no display" in capsys.readouterr().err
+
+
+def test_range_scan_without_a_lab_is_a_message_not_a_crash(make_window, idle, estimated_session):
+    w = opened(make_window, idle, estimated_session)
+    w.controller.range_scan()
+    assert w.views.messages.kind == "error" and "connect to the lab first" in w.views.messages.text
+
+
+def test_method_iii_runs_with_a_live_curve_and_renders_a_rig_lamp_with_interreflection(qtbot, make_window, idle,
+                                                                                     estimated_session, tmp_path):
+    session = shutil.copytree(estimated_session, tmp_path / "copy")
+    w = opened(make_window, idle, session)
+    ev = w.views.estimate
+    ev.checks["local"].setChecked(False)
+    ev.checks["photon"].setChecked(True)
+    ev.forms["photon"].editor("photons").setValue(20000)
+    qtbot.mouseClick(ev.run_button, Qt.MouseButton.LeftButton)
+    idle(w, timeout=120)
+    assert w.views.messages.kind != "error", w.views.messages.text
+    assert ev.live_points and ev.live_points[0]["iteration"] == 0      # drawn while it ran
+    report = Session.open(session).read_results("photon").report
+    assert report["iterations"]
+    rv = w.views.relight
+    rv.method_combo.setCurrentText("photon")
+    qtbot.waitUntil(lambda: rv.inter_button.isEnabled(), timeout=10000)
+    qtbot.mouseClick(rv.inter_button, Qt.MouseButton.LeftButton)
+    qtbot.waitUntil(lambda: "interreflected" in rv.info.text(), timeout=60000)
+    assert "forward model" in rv.info.text()

@@ -1,0 +1,199 @@
+"""Method III (inverse photon mapping) in the pipeline, on simulated sessions with ground truth."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.pipeline import EstimationConfig, estimate_session, load_estimation_config
+from app.session import Session
+from app.simulate import SimOptions, simulate_session, simulated_capture
+from estimation.local import LocalConfig
+from estimation.photon_inverse import PhotonConfig, PhotonConfigError, photon_config_from_dict
+from estimation.rig import RigConfig
+from estimation.states import ESTIMATED, NOTE_DIVERGED, NOTE_MISFIT, diffuse_state
+from sim.render import Renderer
+from sim.scenes import get_scene
+
+FOLD_LAMPS = (17, 29, 41, 5, 53)
+
+
+def config(**photon) -> EstimationConfig:
+    """Method I and II with the robust (all-observation) fit, method III as given."""
+    return EstimationConfig(local=LocalConfig(variant="robust"), photon=PhotonConfig(**photon))
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    root = tmp_path_factory.mktemp("photon")
+    made = {}
+
+    def get(scene, n, lamps, spp):
+        key = (scene, n, lamps, spp)
+        if key not in made:
+            made[key] = simulate_session(root / f"{scene}-{n}-{len(lamps)}", scene, list(lamps),
+                                         RigConfig(n_rows=n, n_cols=n),
+                                         SimOptions(spp=spp, bounces=3, noise="default", seed=5))
+        return made[key]
+    return get
+
+
+@pytest.fixture(scope="module")
+def folds(sessions):
+    """Both setups of the paper's object E at 96x96 under 5 lamps, estimated with I, II and III."""
+    out = {}
+    for scene in ("vfold-glossy", "vfold"):
+        s = sessions(scene, 96, FOLD_LAMPS, 64)
+        reports = estimate_session(s, ["local", "radiosity", "photon"], config())
+        out[scene] = (s, reports)
+    return out
+
+
+@pytest.fixture(scope="module")
+def duck(sessions):
+    s = sessions("duck", 96, (42, 41, 10, 11, 48, 49, 59, 58, 0, 1, 4, 7), 16)
+    return s, estimate_session(s, ["local", "radiosity", "photon"], config())
+
+
+def fold_bands(session, method):
+    """Mean rho_d / truth - 1 over the fold-facing columns (|phi| <= 7.5 deg) in bands of |z - 0.15|, where the
+    diffuse state is estimated and no misfit is flagged."""
+    res = session.read_results(method)
+    truth = session.read_truth()[0]
+    n = truth.shape[0]
+    z = (np.arange(n) + 0.5) / n * 0.3
+    cols = [c % n for c in range(-2, 3)]
+    ratio = (res.params["rho_d"] / truth).mean(axis=-1)[:, cols]
+    ok = ((diffuse_state(res.flags) == ESTIMATED) & ((res.flags & NOTE_MISFIT) == 0))[:, cols]
+    bands = []
+    for lo, hi in ((0, 0.02), (0.02, 0.04), (0.04, 0.06), (0.06, 0.08), (0.08, 0.11)):
+        sel = ((np.abs(z - 0.15) >= lo) & (np.abs(z - 0.15) < hi))[:, None] & ok
+        assert sel.sum() >= 10
+        bands.append(ratio[sel].mean() - 1)
+    return np.array(bands)
+
+
+def test_glossy_fold_rho_d_is_flat_with_method_three_where_method_two_is_biased(folds):
+    s, _ = folds["vfold-glossy"]
+    iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
+    assert abs(iii.mean()) < 0.02                 # measured -0.2 %
+    assert np.abs(iii).max() < 0.06               # every band; measured 4.2 % (capture and photon noise ~2 %)
+    assert ii.min() > 0.08                        # method II: specular interreflection counted as albedo (Fig. 21)
+
+
+def test_diffuse_fold_methods_two_and_three_agree(folds):
+    s, _ = folds["vfold"]
+    iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
+    assert np.abs(iii - ii).max() < 0.04          # measured 2.5 % (Fig. 20: no difference)
+    assert np.abs(iii).max() < 0.05 and fold_bands(s, "local").max() > 0.15
+
+
+def test_duck_image_error_of_method_three_below_one_and_two(duck):
+    _, r = duck
+    img = {m: r[m]["image_error"]["mean"] for m in ("local", "radiosity", "photon")}
+    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.8 vs 11.9 (II), 12.3 (I)
+    s = duck[0]
+    truth = s.read_truth()[0]
+
+    def median_rel(method):
+        res = s.read_results(method)
+        ok = (diffuse_state(res.flags) == ESTIMATED) & np.isfinite(truth).all(-1) & ((res.flags & NOTE_MISFIT) == 0)
+        return np.median(np.abs(res.params["rho_d"] - truth).mean(-1)[ok] / truth.mean(-1)[ok])
+
+    assert median_rel("photon") < median_rel("local")       # measured 1.9 % vs 2.2 % (the tail: docs/photon.md)
+
+
+def test_joint_solver_error_never_increases_and_converges_within_ten_iterations(duck):
+    its = duck[1]["photon"]["iterations"]
+    chi2 = [it["chi2"] for it in its]
+    err = [it["error"] for it in its]
+    assert 1 <= len(its) - 1 <= 10
+    assert all(b <= a for a, b in zip(chi2, chi2[1:], strict=False))            # its objective, by construction
+    assert all(b <= a * 1.005 for a, b in zip(err, err[1:], strict=False))      # eq. 14 unweighted: within 0.5 %
+    assert err[-1] < 0.7 * err[0]
+    assert all(it["elapsed_s"] >= 0 for it in its)
+
+
+def test_paper_variant_records_its_oscillating_curve(sessions):
+    s = sessions("duck", 64, (53, 41, 1, 0, 59, 47), 16)
+    r = estimate_session(s, ["photon"], config(variant="paper", photons=100_000))["photon"]
+    err = [it["error"] for it in r["iterations"]]
+    assert len(err) == 51 and [it["iteration"] for it in r["iterations"]] == list(range(51))
+    assert err[-1] < err[0]
+    assert any(b > a for a, b in zip(err, err[1:], strict=False))     # the paper's oscillation (Fig. 24)
+    assert r["best_iteration"] == int(np.argmin(err))
+
+
+def test_same_seed_same_result(sessions, tmp_path):
+    s = sessions("duck", 64, (53, 41, 1, 0, 59, 47), 16)
+    cfg = config(photons=50_000, joint_iterations=2)
+    maps = []
+    for _ in range(2):
+        estimate_session(s, ["photon"], cfg)
+        maps.append(s.read_results("photon").params)
+    for k in ("rho_d", "rho_s", "sigma"):
+        assert np.array_equal(maps[0][k], maps[1][k], equal_nan=True)
+
+
+def white_fold_session(path):
+    """The paper's fold with albedo 0.95 everywhere (vgroove's faces): interreflection up to half the light.
+
+    (The built-in vgroove's faces are steeper than the cylindrical scan resolves at test sizes, so none of its
+    inner points is observed.)"""
+    rig = RigConfig(n_rows=64, n_cols=64)
+    white = np.array([0.95, 0.95, 0.95])
+
+    def material(prim, bary, points):
+        n = len(prim)
+        return np.tile(white, (n, 1)), np.zeros((n, 3)), np.full(n, 0.1)
+
+    scene = dataclasses.replace(get_scene("vfold"), material=material)
+    renderer = Renderer(scene, rig)
+    s = Session.create(path, rig, "white-fold", scene="vfold", seed=5)
+    s.write_range(renderer.range_image().astype(np.float32))
+    s.write_truth(*renderer.truth())
+    s.set_plan(list(FOLD_LAMPS))
+    opts = SimOptions(spp=16, bounces=3, noise="default", seed=5)
+    for lamp in FOLD_LAMPS:
+        s.write_capture(lamp, simulated_capture(renderer, [lamp], opts, lamp), spp=16, bounces=3, noise="default")
+    return s
+
+
+def test_bright_fold_stays_finite_bounded_and_flags_what_it_cannot_trust(tmp_path):
+    s = white_fold_session(tmp_path / "white")
+    r = estimate_session(s, ["photon"], config(photons=200_000, max_indirect_share=0.3))["photon"]
+    res = s.read_results("photon")
+    surface = np.isfinite(s.read_range())
+    for k in ("rho_d", "rho_s", "sigma"):
+        assert np.isfinite(res.params[k][surface]).all()
+    assert res.params["rho_d"][surface].max() <= 1.0
+    assert r["interreflection"]["max_indirect_share"] > 0.3          # the stiff case is exercised
+    assert r["interreflection"]["flagged_points"] > 0
+    assert ((res.flags[surface] & NOTE_DIVERGED) > 0).any()
+    errs = [it["error"] for it in r["iterations"]]
+    assert len(errs) >= 2 and errs[-1] < errs[0]                       # no divergence
+
+
+def test_cli_estimate_photon_paper_variant_writes_results(sessions, capsys):
+    s = sessions("duck", 64, (53, 41, 1, 0, 59, 47), 16)
+    cfg_file = s.path / "est.toml"
+    cfg_file.write_text("[local]\nvariant = \"robust\"\n[photon]\nphotons = 20000\nmax_iterations = 3\n")
+    assert main(["estimate", str(s.path), "--methods", "III", "--variant", "paper", "--config", str(cfg_file),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)["photon"]
+    assert out["variant"] == "paper" and len(out["iterations"]) == 4
+    assert (s.path / "results" / "photon" / "params.exr").is_file()
+
+
+def test_photon_config_section_is_validated_by_key(tmp_path):
+    path = tmp_path / "est.toml"
+    path.write_text("[photon]\nphotons = 10\n")
+    with pytest.raises(PhotonConfigError, match="photon.photons"):
+        load_estimation_config(path)
+    with pytest.raises(PhotonConfigError, match="unknown key photon.bogus"):
+        photon_config_from_dict({"bogus": 1})
+    with pytest.raises(PhotonConfigError, match="photon.variant"):
+        photon_config_from_dict({"variant": "robust"})
+    assert load_estimation_config().photon == dataclasses.replace(PhotonConfig())
