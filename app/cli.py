@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from app import bench, bench_acquire, planning, quality_cli, scan, scan_cli
+from app import bench, bench_acquire, planning, quality_cli, scan, scan_cli, sweep
 from app.config import rig_for
 from app.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
 from app.progress import ProgressBar
@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(e.g. 16,64,256): error against run time")
     p.add_argument("--photons", default="", help="with --estimate: also run method III at these photon counts "
                    "per lamp, e.g. 100000,400000,1600000 (error against run time)")
+    p.add_argument("--sweep", metavar="SESSION_OR_SCENE", help="sweep every method's quality knob on a recorded "
+                   "session (left untouched) or a simulated scene: wall time and errors per setting")
+    p.add_argument("--plot", help="with --sweep: the error-against-run-time plot (PNG)")
 
     p = sub.add_parser("gui", help="the operator GUI (PySide6); --screenshot renders one view to a PNG")
     p.add_argument("session", nargs="?", help="a recorded session to open")
@@ -198,10 +201,10 @@ def cmd_plan(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    """refscan demo: scan the duck in the simulated lab (range, plan, planned captures), estimate, print the table."""
+    """refscan demo: scan the duck in the simulated lab (range, plan, captures), estimate with every method, report."""
     out = Path(a.out) if a.out else Path("refscan-demo") / time.strftime("%Y%m%d-%H%M%S")
     setup = scan.prepare(scan.ScanRequest(out=out, scene="duck", rows=96, cols=96, seed=1, spp=8, bounces=2,
-                                          noise="default"))
+                                          noise="default", held_out=(28,)))  # lamp 28 checks the estimate
     session, acquired = scan.run(setup, scan.ProgressView(), scan_seconds=0.1, progress_steps=2)  # a quick turn
     if acquired.plan_report is not None:
         print(planning.format_report(acquired.plan_report))
@@ -209,8 +212,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
     from app.pipeline import METHODS
     reports = estimate_session(session, list(METHODS), load_estimation_config(),
                                progress=lambda msg: print(f"demo: estimate: {msg}", file=sys.stderr))
+    from app.report import format_outcome, write_report
+    print("demo: writing the report", file=sys.stderr)
+    outcome = write_report(session.path)
     print(format_reports(reports))
-    print(f"results in {session.path / 'results'}")
+    print(format_outcome(outcome))
     return 0
 
 
@@ -245,7 +251,7 @@ def parse_rays(text: str) -> tuple[int, ...]:
 
 def cmd_bench(a: argparse.Namespace) -> int:
     """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
-    every = not (a.sim or a.plan or a.estimate or a.acquire)
+    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
     result: dict = {"machine": bench.machine()}
     parts = [
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
@@ -255,9 +261,11 @@ def cmd_bench(a: argparse.Namespace) -> int:
                                                               photons=parse_counts(a.photons, "--photons")),
          bench.format_estimate),
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
+        ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
+         sweep.format_sweep),
     ]
     for name, asked, run, fmt in parts:
-        if asked or every:
+        if asked or (every and name != "sweep"):
             result[name] = run()
             if not a.json:
                 print(fmt(result[name]), flush=True)

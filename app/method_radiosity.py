@@ -197,7 +197,7 @@ def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, 
     mesh, patches, ff, cached, note = radiosity_setup(prep, cfg, say, wall)
     ff_report = {**form_factor_report(prep, cfg, patches, ff, cached, wall["form_factors"]),
                  **({"cache_error": note} if note else {})}
-    if prep.prune and ff_report["mass"] < cfg.min_mass:
+    if ff_report["mass"] < cfg.min_mass:   # pruned or not: no mass, no interreflection (issue 5)
         return as_method_one(prep, local_cfg, done, f"form-factor mass {ff_report['mass']:.2e} < radiosity.min_mass "
                              f"{cfg.min_mass:g}: no patch sees another, no interreflection computed, the result is "
                              "method I's", {"form_factors": ff_report}, wall, say)

@@ -20,6 +20,16 @@ def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("...k,...k->...", a, b)
 
 
+def tangent_frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents completing unit normals n [M, 3] to an orthonormal frame (Duff et al. 2017)."""
+    s = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (s + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t1 = np.stack([1 + s * n[:, 0] ** 2 * a, s * b, -s * n[:, 0]], axis=1)
+    t2 = np.stack([b, s + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
+    return t1, t2
+
+
 def half_angle(n: np.ndarray, l_dir: np.ndarray, v_dir: np.ndarray) -> np.ndarray:
     """theta_r = angle(N, H), H the bisector of unit L and V."""
     h = normalize(l_dir + v_dir)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from estimation.brdf import tangent_frame
 from estimation.freespace import behind_scan, cylinder_exit
 from estimation.patches import triangle_area_normals
 from estimation.raycast import RayCaster, surface_offset
@@ -66,16 +67,6 @@ def stratified_square(n: int, k: int, rng: np.random.Generator) -> tuple[np.ndar
     u1 = (idx // b + rng.random((n, k))) / a
     u2 = (idx % b + rng.random((n, k))) / b
     return u1, u2
-
-
-def tangent_frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents completing unit normals n [M, 3] to an orthonormal frame (Duff et al. 2017)."""
-    s = np.where(n[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (s + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t1 = np.stack([1 + s * n[:, 0] ** 2 * a, s * b, -s * n[:, 0]], axis=1)
-    t2 = np.stack([b, s + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
-    return t1, t2
 
 
 def cosine_directions(normals: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from estimation.brdf import COS_EPS
+from estimation.brdf import COS_EPS, tangent_frame
 from estimation.formfactors import GapTest, through_gap
 from estimation.raycast import RayCaster, surface_offset
 from estimation.rig import RigConfig, lamp_grid_offsets
@@ -79,16 +79,6 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     return np.bincount(faces.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=len(vertices))
-
-
-def tangent_frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents completing unit normals n [M, 3] to an orthonormal frame (Duff et al. 2017)."""
-    s = np.where(n[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (s + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t1 = np.stack([1 + s * n[:, 0] ** 2 * a, s * b, -s * n[:, 0]], axis=1)
-    t2 = np.stack([b, s + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
-    return t1, t2
 
 
 # ---------------------------------------------------------------- the BRDF on stored geometry (eq. 1)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimation.brdf import brdf, dot, half_angle, normalize, reflected_radiance
+from estimation.brdf import brdf, dot, half_angle, normalize, reflected_radiance, tangent_frame
 from estimation.raycast import offset_origins
 from estimation.rig import RigConfig, camera_rays, lamp_positions
 from sim.scenes import Scene
@@ -81,16 +81,6 @@ def direct_light(
     return out
 
 
-def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents completing n to an orthonormal frame (Duff et al. 2017)."""
-    s = np.where(n[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (s + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t1 = np.stack([1 + s * n[:, 0] ** 2 * a, s * b, -s * n[:, 0]], axis=1)
-    t2 = np.stack([b, s + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
-    return t1, t2
-
-
 def _lobe_pdf_h(cos_h: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """Solid-angle density of H when theta_r is Rayleigh(sigma) (a 2D Gaussian on the tangent plane)."""
     th = np.arccos(np.clip(cos_h, -1.0, 1.0))
@@ -111,7 +101,7 @@ def sample_brdf(
     n = len(normals)
     md, ms = rho_d.mean(axis=1), rho_s.mean(axis=1)
     w_s = np.where(md + ms > 0, ms / np.where(md + ms > 0, md + ms, 1.0), 0.0)
-    t1, t2 = _basis(normals)
+    t1, t2 = tangent_frame(normals)
     r1, r2, r3 = rng.random(n), rng.random(n), rng.random(n)
     use_spec = r3 < w_s
     # cosine-weighted hemisphere

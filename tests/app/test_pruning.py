@@ -49,19 +49,9 @@ def test_pruned_run_of_every_method_equals_full_run_within_noise(session_of, sce
     full_reports, full = run(session_of(scene), variant, prune=False)
     pruned_reports, pruned = run(session_of(scene), variant, prune=True)
     surface = np.isfinite(Session.open(session_of(scene)).read_range())
-    differ_by_design = []
     for m in METHODS:
         a, b = full[m], pruned[m]
         assert full_reports[m]["pruned"] is False and pruned_reports[m]["pruned"] is True
-        same = all(np.allclose(b.params[k][surface], a.params[k][surface], atol=1e-6) for k in ("rho_d", "rho_s",
-                                                                                               "sigma"))
-        own = not full_reports[m].get("interreflection_skipped") and pruned_reports[m].get("interreflection_skipped")
-        if not same and m != "local" and (own or full_reports[m].get("initial") in differ_by_design):
-            # the method's full path on a convex scene is its own estimator with zero interreflection, while its
-            # convex shortcut returns method I's result (or it starts from such a method): a difference of the
-            # method's design, not of pruning
-            differ_by_design.append(m)
-            continue
         for k in ("rho_d", "rho_s", "sigma"):
             np.testing.assert_allclose(b.params[k][surface], a.params[k][surface], atol=1e-6, err_msg=f"{m} {k}")
         assert np.array_equal(a.flags & 0xFFF, b.flags & 0xFFF), m                 # every state
@@ -75,9 +65,6 @@ def test_pruned_run_of_every_method_equals_full_run_within_noise(session_of, sce
     assert all(e["why"] and "saved_how" in e for e in skipped.values())
     assert pruned_reports["local"]["shadow_rays"] == 0 and full_reports["local"]["shadow_rays"] > 0
     assert not full_reports["local"]["skipped"]
-    if differ_by_design:
-        pytest.xfail(f"{', '.join(differ_by_design)}: the convex shortcut returns method I's result, the full path "
-                     "the method's own zero-interreflection estimate (method owner to reconcile)")
 
 
 def test_a_lamp_without_coverage_is_dropped_and_changes_nothing(session_of, tmp_path):
