@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from estimation.config_table import config_from_table
 from estimation.noise import noise_sd
 from estimation.observe import T_BOTH, T_DIFF, Observations, select_points
 from estimation.rig import SensorConfig
@@ -88,16 +89,7 @@ class LocalConfig:
 
 def local_config_from_dict(table: dict) -> LocalConfig:
     """Build a LocalConfig from the [local] table; unknown keys and wrong types name the key."""
-    kinds = {f.name: f.type for f in fields(LocalConfig)}
-    kw = {}
-    for key, value in table.items():
-        if key not in kinds:
-            raise LocalConfigError(f"estimation config: unknown key local.{key}")
-        want = {"str": str, "int": int, "float": (int, float)}[kinds[key]]
-        if isinstance(value, bool) or not isinstance(value, want):
-            raise LocalConfigError(f"estimation config: local.{key} = {value!r} is invalid; expected {kinds[key]}")
-        kw[key] = float(value) if kinds[key] == "float" else value
-    return LocalConfig(**kw)
+    return config_from_table(LocalConfig, table, "local", LocalConfigError)
 
 
 @dataclass(frozen=True)

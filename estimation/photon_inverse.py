@@ -29,11 +29,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
 
+from estimation.config_table import config_from_table
 from estimation.local import (
     LocalConfig,
     _nnls2,
@@ -125,16 +126,7 @@ class PhotonConfig:
 
 def photon_config_from_dict(table: dict) -> PhotonConfig:
     """Build a PhotonConfig from the [photon] table; unknown keys and wrong types name the key."""
-    kinds = {f.name: f.type for f in fields(PhotonConfig)}
-    kw = {}
-    for key, value in table.items():
-        if key not in kinds:
-            raise PhotonConfigError(f"estimation config: unknown key photon.{key}")
-        want = {"str": str, "int": int, "float": (int, float)}[kinds[key]]
-        if isinstance(value, bool) or not isinstance(value, want):
-            raise PhotonConfigError(f"estimation config: photon.{key} = {value!r} is invalid; expected {kinds[key]}")
-        kw[key] = float(value) if kinds[key] == "float" else value
-    return PhotonConfig(**kw)
+    return config_from_table(PhotonConfig, table, "photon", PhotonConfigError)
 
 
 # ---------------------------------------------------------------- the model of one observation (eq. 13)

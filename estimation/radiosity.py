@@ -12,11 +12,13 @@ radiosity and irradiance from the captures (eq. 10), eq. 9, the corrected observ
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
+from estimation.config_table import config_from_table
 
 PER_COLUMN_MODES = ("none", "rescale", "model")   # how estimation/column_light.py carries light between columns
 ALBEDO_RULES = ("patch", "vertex")
@@ -68,17 +70,7 @@ class RadiosityConfig:
 
 def radiosity_config_from_dict(table: dict) -> RadiosityConfig:
     """Build a RadiosityConfig from the [radiosity] table; unknown keys and wrong types name the key."""
-    kinds = {f.name: f.type for f in fields(RadiosityConfig)}
-    kw = {}
-    for key, value in table.items():
-        if key not in kinds:
-            raise RadiosityConfigError(f"estimation config: unknown key radiosity.{key}")
-        kind = kinds[key]
-        want = {"str": str, "int": int, "float": (int, float), "bool": bool}[kind]
-        if (isinstance(value, bool) and kind != "bool") or not isinstance(value, want):
-            raise RadiosityConfigError(f"estimation config: radiosity.{key} = {value!r} is invalid; expected {kind}")
-        kw[key] = float(value) if kind == "float" else value
-    return RadiosityConfig(**kw)
+    return config_from_table(RadiosityConfig, table, "radiosity", RadiosityConfigError)
 
 
 def unit_irradiance(lamp_pos: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -32,9 +32,7 @@ def _cmap(name: str):
     """A matplotlib colour map whose NaN colour is a light grey (no surface)."""
     from matplotlib import colormaps
 
-    cmap = colormaps[name].copy()
-    cmap.set_bad("#eeeeee")
-    return cmap
+    return colormaps[name].with_extremes(bad="#eeeeee")
 
 
 def shade(normals: np.ndarray, rig: RigConfig) -> np.ndarray:
