@@ -238,17 +238,6 @@ def parse_counts(text: str, option: str) -> tuple[int, ...]:
     return counts
 
 
-def parse_rays(text: str) -> tuple[int, ...]:
-    """'16,64,256' -> (16, 64, 256) for bench --rays; a bad value is a one-line error."""
-    try:
-        rays = tuple(int(t) for t in text.split(",") if t.strip())
-    except ValueError:
-        raise ValueError(f"--rays must be comma-separated integers, not {text!r}") from None
-    if any(k < 1 for k in rays):
-        raise ValueError(f"--rays: {text!r} has a value below 1")
-    return rays
-
-
 def cmd_bench(a: argparse.Namespace) -> int:
     """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
     every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
@@ -257,7 +246,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
         ("plan", a.plan, lambda: bench.bench_plan(rig_for(None), repeat=a.repeat), bench.format_plan),
         ("estimate", a.estimate, lambda: bench.bench_estimate(rig_for(None), scene=a.scene, size=a.size,
-                                                              repeat=a.repeat, rays=parse_rays(a.rays),
+                                                              repeat=a.repeat, rays=parse_counts(a.rays, "--rays"),
                                                               photons=parse_counts(a.photons, "--photons")),
          bench.format_estimate),
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
