@@ -23,3 +23,12 @@ def config_from_table(cls: type[T], table: dict, section: str, error: type[Value
             raise error(f"estimation config: {section}.{key} = {value!r} is invalid; expected {kind}")
         kw[key] = float(value) if kind == "float" else value
     return cls(**kw)
+
+
+def check_values(obj: object, section: str, checks: list[tuple[bool, str, str]], error: type[ValueError]) -> None:
+    """Raise `error` naming section.key for the first (ok, key, expected) check that fails; for a key written
+    'a/b' the value shown is a's."""
+    for ok, key, want in checks:
+        if not ok:
+            value = getattr(obj, key.split("/")[0])
+            raise error(f"estimation config: {section}.{key} = {value!r} is invalid; expected {want}")

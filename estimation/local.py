@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from estimation.config_table import config_from_table
+from estimation.config_table import check_values, config_from_table
 from estimation.noise import noise_sd
 from estimation.observe import T_BOTH, T_DIFF, Observations, select_points
 from estimation.rig import SensorConfig
@@ -81,10 +81,7 @@ class LocalConfig:
             (self.sigma_default > 0, "sigma_default", "> 0"),
             (0 < self.detect_theta_deg < 90, "detect_theta_deg", "in (0, 90)"),
         ]
-        for ok, key, want in checks:
-            if not ok:
-                raise LocalConfigError(f"estimation config: local.{key} = {getattr(self, key.split('/')[0])!r} "
-                                       f"is invalid; expected {want}")
+        check_values(self, "local", checks, LocalConfigError)
 
 
 def local_config_from_dict(table: dict) -> LocalConfig:

@@ -34,7 +34,7 @@ from functools import partial
 
 import numpy as np
 
-from estimation.config_table import config_from_table
+from estimation.config_table import check_values, config_from_table
 from estimation.local import (
     LocalConfig,
     _nnls2,
@@ -110,10 +110,7 @@ class PhotonConfig:
             (0 <= self.min_indirect_share < 1, "min_indirect_share", "in [0, 1)"),
             (self.rho_d_max > 0, "rho_d_max", "> 0"),
         ]
-        for ok, key, want in checks:
-            if not ok:
-                raise PhotonConfigError(f"estimation config: photon.{key} = {getattr(self, key)!r} is invalid; "
-                                        f"expected {want}")
+        check_values(self, "photon", checks, PhotonConfigError)
 
     def stride_for(self, n_cols: int) -> int:
         """Gather stride for a scan of n_cols columns (gather_stride, or n_cols // 128 when 0)."""

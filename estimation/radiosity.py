@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from estimation.config_table import config_from_table
+from estimation.config_table import check_values, config_from_table
 
 PER_COLUMN_MODES = ("none", "rescale", "model")   # how estimation/column_light.py carries light between columns
 ALBEDO_RULES = ("patch", "vertex")
@@ -62,10 +62,7 @@ class RadiosityConfig:
             (0 < self.tol < 1, "tol", "in (0, 1)"),
             (self.max_iter >= 1, "max_iter", "an integer >= 1"),
         ]
-        for ok, key, want in checks:
-            if not ok:
-                raise RadiosityConfigError(f"estimation config: radiosity.{key} = {getattr(self, key)!r} is "
-                                           f"invalid; expected {want}")
+        check_values(self, "radiosity", checks, RadiosityConfigError)
 
 
 def radiosity_config_from_dict(table: dict) -> RadiosityConfig:
