@@ -167,7 +167,14 @@ def format_reports(reports: dict[str, dict]) -> str:
                      f"{pct(img['relative_rmse'])} {pct(rel[0])} {pct(rel[1])} {pct(rel[2])} "
                      f"{pct(r['coverage']['estimated'])}")
     lines.append("img mean/var: |captured - re-rendered| summed over RGB, 0-255 = each capture's 99.9th percentile;"
-                 " parameter errors: mean relative, over estimated pixels")
+                 " re-rendered by each method's own forward model; parameter errors: mean relative, over estimated "
+                 "pixels")
+    table = (reports.get("photon") or {}).get("table3")
+    if table:
+        lines += ["", "Table 3 as the paper: every method's estimate rendered with all interreflections by method "
+                  "III's photon map", f"{'method':<10} {'img mean':>9} {'img var':>9} {'rel RMSE':>9}"]
+        for name, e in table["methods"].items():
+            lines.append(f"{name:<10} {e['mean']:9.3f} {e['variance']:9.3f} {pct(e['relative_rmse'])}")
     return "\n".join(lines)
 
 

@@ -14,8 +14,9 @@ from collections.abc import Callable
 import numpy as np
 
 from app.method_radiosity import gap_test
-from app.prepared import MethodOutput, Prepared, at_points, fill_and_flag
+from app.prepared import MethodOutput, Prepared, at_points, captured_radiance, fill_and_flag
 from estimation.local import LocalConfig
+from estimation.metrics import image_error
 from estimation.photon_inverse import (
     PhotonConfig,
     PhotonResult,
@@ -125,7 +126,27 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     t0 = time.perf_counter()
     predicted = render_full(prep, model, at_points(prep, maps))
     wall["rerender"] = time.perf_counter() - t0
-    return MethodOutput(maps, flags, predicted, wall, photon_report(cfg, init_name, model, res, extra))
+    t0 = time.perf_counter()
+    table = table3(prep, model, {**{k: v.maps for k, v in done.items() if k != "photon"}, "photon": maps})
+    wall["table3"] = time.perf_counter() - t0
+    report = {**photon_report(cfg, init_name, model, res, extra), "table3": table}
+    return MethodOutput(maps, flags, predicted, wall, report)
+
+
+TABLE3_RENDERER = ("every method's estimate rendered with all interreflections by method III's photon map (exact "
+                   "direct term + the photons traced for this run, re-weighted by that estimate), as the paper's "
+                   "Table 3")
+
+
+def table3(prep: Prepared, model: PhotonModel, maps: dict[str, dict[str, np.ndarray]]) -> dict:
+    """The paper's Table 3: image error (mean, variance, relative RMSE) of every method's maps, all rendered by
+    the same full-interreflection renderer (this run's photon model), on the same usable pixels."""
+    captured, usable = captured_radiance(prep)
+    out = {}
+    for name, m in maps.items():
+        err = image_error(captured, render_full(prep, model, at_points(prep, m)), usable)
+        out[name] = {k: err[k] for k in ("mean", "variance", "relative_rmse")}
+    return {"renderer": TABLE3_RENDERER, "methods": out}
 
 
 def keep_interpolated_lobes(prep: Prepared, maps: dict[str, np.ndarray], res: PhotonResult) -> None:
@@ -140,7 +161,12 @@ def keep_interpolated_lobes(prep: Prepared, maps: dict[str, np.ndarray], res: Ph
 def photon_report(cfg: PhotonConfig, init_name: str, model: PhotonModel, res: PhotonResult, extra: dict) -> dict:
     """Method III's own report fields: the iteration curve (Fig. 24), what was traced, what was flagged."""
     its = res.iterations
-    best = int(np.argmin([it["error"] for it in its])) if its else 0
+    if not its:
+        best = 0
+    elif cfg.variant == "joint":
+        best = int(its[-1]["iteration"])      # the joint solver keeps its last iterate whole
+    else:
+        best = int(np.argmin([it["error"] for it in its]))     # the paper's rule (per point; this is the total's)
     paths = model.paths
     return {
         "initial": init_name, **extra,

@@ -16,7 +16,7 @@ from app.config import configs_dir
 from app.method_local import run_local
 from app.method_photon import forward_photon, run_photon
 from app.method_radiosity import forward_radiosity, run_radiosity
-from app.prepared import MethodOutput, PipelineError, Prepared, coverage, prepare
+from app.prepared import MethodOutput, PipelineError, Prepared, captured_radiance, coverage, prepare
 from app.publish import publish_results
 from app.savings import method_seconds_on_sample
 from app.session import REPORT, RESULTS_DIR, Session
@@ -144,10 +144,7 @@ FORWARD_MODELS["photon"] = _photon_forward
 
 def evaluate(prep: Prepared, maps: dict[str, np.ndarray], flags: np.ndarray, predicted: np.ndarray) -> dict:
     """Image error (Table 3) against the captures and, with truth.exr, parameter errors."""
-    sensor = prep.session.rig.sensor
-    finite = np.isfinite(prep.images).all(-1)
-    usable = finite & (np.where(finite[..., None], prep.images, 0.0) < sensor.saturation * (1 - 1e-6)).all(-1)
-    captured = np.where(np.isfinite(prep.images), prep.images, 0.0) / sensor.gain
+    captured, usable = captured_radiance(prep)
     out = {"image_error": image_error(captured, predicted, usable)}
     truth = prep.session.read_truth()
     if truth is not None:

@@ -163,6 +163,13 @@ def at_points(prep: Prepared, maps: dict[str, np.ndarray]) -> tuple[np.ndarray, 
     return (maps["rho_d"].reshape(-1, 3)[px], maps["rho_s"].reshape(-1, 3)[px], maps["sigma"].reshape(-1)[px])
 
 
+def captured_radiance(prep: Prepared) -> tuple[np.ndarray, np.ndarray]:
+    """The captures as radiance [P, N, 3] (0 where not finite) and the pixels usable for image errors [P, N]:
+    finite and unclipped."""
+    sensor = prep.session.rig.sensor
+    finite = np.isfinite(prep.images).all(-1)
+    usable = finite & (np.where(finite[..., None], prep.images, 0.0) < sensor.saturation * (1 - 1e-6)).all(-1)
+    return np.where(np.isfinite(prep.images), prep.images, 0.0) / sensor.gain, usable
 
 
 def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray, diffuse: np.ndarray,

@@ -260,6 +260,14 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
                     "method s", "total s"], rows), "",
             "rho_d / rho_s, sigma estimated: share of surface pixels whose parameters come from their own "
             "observations (the rest are filled from neighbours, 3.2, or flagged not estimable).", ""]
+    common = next((r.report["table3"] for r in results if r.name == "photon" and r.report.get("table3")), None)
+    if common:
+        out += ["### The same, every method rendered by one renderer (as the paper's Table 3)", "",
+                f"Rendered: {common['renderer']}. Method I's direct-only model can hide an albedo inflated by "
+                "interreflection; rendered with all interreflections it cannot.", "",
+                _table(["method", "mean", "variance", "relative RMSE"],
+                       [[name, _fmt(e.get("mean"), 2), _fmt(e.get("variance"), 1),
+                         _fmt(e.get("relative_rmse"), pct=True)] for name, e in common["methods"].items()]), ""]
     for which, label in (("estimated", "over each parameter's own estimated pixels"),
                          ("all", "over all surface pixels (filled ones included)")):
         rows = truth_rows(results, which)
@@ -377,6 +385,8 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
     summary = {"session": str(session.path), "methods": [r.name for r in results], "held_out": held,
                "figures": figs,
                "table3": {r.name: r.report.get("image_error") for r in results},
+               "table3_photon_rendered": next((r.report["table3"]["methods"] for r in results
+                                               if r.name == "photon" and r.report.get("table3")), None),
                "wall_s": {r.name: r.report.get("wall_s") for r in results},
                "skipped": {r.name: r.report.get("skipped", []) for r in results}}
     atomic.write_text(folder / "summary.json", json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")

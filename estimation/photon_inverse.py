@@ -297,22 +297,26 @@ def specular_basis(t: FitTerms, sigma: np.ndarray) -> np.ndarray:
     return np.where(t.usable[..., None], g / t.cv, 0.0)
 
 
-def lobe_sd(t: FitTerms, ks: np.ndarray, sigma: np.ndarray, h: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Newton sd of sigma and of the mean rho_s [N] from the Fisher matrix of (rho_d/pi, rho_s scale, sigma),
-    the channels sharing the scale and sigma (method I's test of whether the data determine a lobe)."""
+def lobe_sd(t: FitTerms, kd: np.ndarray, ks: np.ndarray, sigma: np.ndarray, h: float = 0.05
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton sd of sigma, of the mean rho_s and of the mean rho_d/pi [N] from the Fisher matrix of
+    (rho_d/pi scale, rho_s scale, sigma), the channels keeping their ratios (method I's test of whether the data
+    determine a lobe, and tell it from the diffuse term)."""
     g = specular_basis(t, sigma)
     dg = (specular_basis(t, sigma * (1 + h)) - specular_basis(t, sigma * (1 - h))) / (2 * h * sigma)[None, :, None]
-    km = ks.mean(axis=1)
-    ratio = np.where(km[:, None] > 0, ks / np.where(km > 0, km, 1.0)[:, None], 1.0)
-    cols = [t.a, g * ratio[None], ks[None] * dg]
+
+    def ratio(x: np.ndarray) -> np.ndarray:
+        m = x.mean(axis=1)
+        return np.where(m[:, None] > 0, x / np.where(m > 0, m, 1.0)[:, None], 1.0)[None]
+
+    cols = [t.a * ratio(kd), g * ratio(ks), ks[None] * dg]
     fisher = np.empty((len(sigma), 3, 3))
     for i in range(3):
         for j in range(3):
             fisher[:, i, j] = np.sum(t.w * cols[i] * cols[j], axis=(0, 2))
     fisher += np.eye(3) * 1e-12 * np.trace(fisher, axis1=1, axis2=2)[:, None, None]
     cov = np.linalg.pinv(fisher)
-    var_s, var_k = cov[:, 2, 2], cov[:, 1, 1]
-    return (np.where(var_s >= 0, np.sqrt(np.abs(var_s)), np.inf), np.where(var_k >= 0, np.sqrt(np.abs(var_k)), np.inf))
+    return tuple(np.where(cov[:, i, i] >= 0, np.sqrt(np.abs(cov[:, i, i])), np.inf) for i in (2, 1, 0))
 
 
 def fit_at_sigma(t: FitTerms, sigma: np.ndarray, rho_s_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -425,12 +429,16 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     gain = fit.chi2_diffuse - fit.chi2
     measured = (usable & (obs.cls == T_BOTH)).any(axis=0)
     sane = (fit.ks.sum(axis=1) > 0) & (fit.n_obs >= 3) & (fit.ks.max(axis=1) < local.rho_s_max)
-    sd_sigma, sd_ks = np.full(len(gain), np.inf), np.full(len(gain), np.inf)
+    sd_sigma, sd_ks, sd_kd = (np.full(len(gain), np.inf) for _ in range(3))
     idx = np.nonzero(measured & sane)[0]
     if len(idx):
-        sd_sigma[idx], sd_ks[idx] = lobe_sd(subset_terms(t, idx), fit.ks[idx], fit.sigma[idx])
+        sd_sigma[idx], sd_ks[idx], sd_kd[idx] = lobe_sd(subset_terms(t, idx), fit.kd[idx], fit.ks[idx],
+                                                        fit.sigma[idx])
     rel = local.max_rel_sd_sigma
-    determined = (sd_sigma < rel * fit.sigma) & (sd_ks < rel * fit.ks.mean(axis=1))
+    # a lobe so broad that the data cannot tell it from the diffuse term (rho_d's sd above max_rel_sd_rho_d of
+    # rho_d, method I's rule) is not kept: it would trade albedo for gloss
+    determined = ((sd_sigma < rel * fit.sigma) & (sd_ks < rel * fit.ks.mean(axis=1))
+                  & (sd_kd < local.max_rel_sd_rho_d * fit.kd.mean(axis=1)))
     inside = (fit.sigma > local.sigma_min * 1.001) & (fit.sigma < local.sigma_max * 0.999)   # not at a search bound
     kept = (gain > local.lobe_chi2) & sane & measured & determined & inside
     near_mirror = np.where(usable, obs.theta_r, np.inf).min(axis=0) <= math.radians(local.detect_theta_deg)
@@ -537,7 +545,8 @@ def estimate_photon(
     shape: (n_rows, n_cols) of the image, for the row interpolation of lobes that are not measured (paper 5.4):
     both variants start from the initial lobes interpolated so.
     The joint variant is safeguarded: a step that would raise its objective, the noise-weighted eq. 14, is halved
-    (twice at most), else it stops; so that objective never increases.
+    (twice at most), else it stops; so that objective never increases, and its last iterate is kept whole (the
+    paper variant keeps each point's best iterate).
     started: clock value the elapsed times count from (default: now).
     """
     t0 = clock() if started is None else started
@@ -612,6 +621,13 @@ def estimate_photon(
         record(k, cur)
         if gain <= cfg.tolerance * (cur.total_chi2 + gain):
             break
+    if cfg.variant == "joint":
+        # the joint solver lowers its objective for all points together (each point's light depends on the
+        # others'), so its last iterate is kept whole; picking per point among iterates would mix estimates that
+        # do not explain each other's interreflection, and where albedo and an interreflected lobe cannot be
+        # told apart, pick between them at random (measured: a bimodal +-15 % rho_d at the glossy fold)
+        best, best_err = cur.params, cur.err
+        best_it[:] = iterations[-1]["iteration"]
     share = indirect_share(d, cur.incoming.e, usable)
     capped = (best[0] >= cfg.rho_d_max * (1 - 1e-9)).any(axis=1)
     unreliable = capped | (share > cfg.max_indirect_share) | ~np.isfinite(best_err)

@@ -448,3 +448,29 @@ def _spot_scene() -> Scene:
         convex=False,
         material=_texture_material(uv, np.asarray(mesh.faces), albedo, (0.15, 0.15, 0.15), 0.15),
     )
+
+
+# ---------------------------------------------------------------- a scanned surface as a scene
+
+
+def scanned_surface_scene(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                          params: tuple[np.ndarray, np.ndarray, np.ndarray], vertex_point: np.ndarray) -> Scene:
+    """A scan's grid mesh as a scene whose reflectance is params [M] at its points (vertex_point [V]: the point of
+    each vertex, -1 for none), interpolated across each triangle; one-sided like refscan's model of the scan (a
+    black copy 0.2 mm inside absorbs what reaches a back), so the object is exactly the surface refscan sees and
+    a comparison with it is of the light transport and the inversion alone, not of the unscanned surface."""
+    ok = np.isfinite(normals).all(1)
+    inner = vertices - 2e-4 * np.where(ok[:, None], normals, 0.0)
+    nv, nf = len(vertices), len(faces)
+    mesh = trimesh.Trimesh(np.vstack([vertices, inner]), np.vstack([faces, faces[:, ::-1] + nv]), process=False)
+
+    def material(prim: np.ndarray, bary: np.ndarray, points: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        outer = prim < nf
+        c = vertex_point[faces[np.where(outer, prim, prim - nf)]]
+        b = np.column_stack([1 - bary[:, 0] - bary[:, 1], bary])
+        rd = np.einsum("mc,mck->mk", b, params[0][c]) * outer[:, None]
+        rs = np.einsum("mc,mck->mk", b, params[1][c]) * outer[:, None]
+        return rd, rs, np.where(outer, np.einsum("mc,mc->m", b, params[2][c]), 0.1)
+
+    return Scene("scanned", "a scan's grid mesh, one-sided", mesh, None, True, False, material)

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import trimesh
 
 from estimation.observe import observation_geometry
 from estimation.photons import (
@@ -18,7 +17,7 @@ from estimation.photons import (
 from estimation.rig import RigConfig, lamp_positions
 from estimation.surface import range_to_mesh
 from sim.render import Lights, Renderer, RenderSettings, trace_indirect
-from sim.scenes import Scene, get_scene
+from sim.scenes import get_scene, scanned_surface_scene
 
 RIG = RigConfig(n_rows=64, n_cols=64)
 LAMP = 29
@@ -26,25 +25,10 @@ BLOCK = 4
 
 
 def grid_scene(mesh, params, point_vertex):
-    """The scanned grid mesh as a simulator scene with the true reflectance; one-sided like the photon model (a
-    black copy just inside absorbs what reaches the back), so the comparison is of the light transport alone."""
+    """The scanned grid mesh as a simulator scene with the true reflectance, one-sided like the photon model."""
     vp = np.full(len(mesh.vertices), -1)
     vp[point_vertex] = np.arange(len(point_vertex))
-    ok = np.isfinite(mesh.normals).all(1)
-    inner = mesh.vertices - 2e-4 * np.where(ok[:, None], mesh.normals, 0.0)
-    nv, nf = len(mesh.vertices), len(mesh.faces)
-    tm = trimesh.Trimesh(np.vstack([mesh.vertices, inner]), np.vstack([mesh.faces, mesh.faces[:, ::-1] + nv]),
-                         process=False)
-
-    def material(prim, bary, points):
-        outer = prim < nf
-        c = vp[mesh.faces[np.where(outer, prim, prim - nf)]]
-        b = np.column_stack([1 - bary[:, 0] - bary[:, 1], bary])
-        rd = np.einsum("mc,mck->mk", b, params[0][c]) * outer[:, None]
-        rs = np.einsum("mc,mck->mk", b, params[1][c]) * outer[:, None]
-        return rd, rs, np.where(outer, np.einsum("mc,mc->m", b, params[2][c]), 0.1)
-
-    return Scene("grid", "scanned grid mesh", tm, None, True, False, material)
+    return scanned_surface_scene(mesh.vertices, mesh.faces, mesh.normals, params, vp)
 
 
 @pytest.fixture(scope="module")
