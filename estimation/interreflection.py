@@ -157,16 +157,39 @@ def observed_interreflection(scene: RadiosityScene, radiance: np.ndarray, cfg: R
             h_u.append(a @ bp + off)
         rho = combined_albedo(np.stack([observed_albedo(bp, ep, hp) for bp, ep, hp in zip(b, e, h_u, strict=True)]),
                               e)
-    h = np.stack([(scene.ops.vertex_mean @ hp)[scene.of_obs] for hp in h_u])
+    h_v = [scene.ops.vertex_mean @ hp for hp in h_u]
+    h = np.stack([hv[scene.of_obs] for hv in h_v])
     alb = None
-    if cfg.albedo_rule == "patch":
+    if cfg.albedo_rule in ("patch", "edge"):
         alb = np.empty_like(h)
         for p, (bp, ep, hp) in enumerate(zip(b, e, h_u, strict=True)):
             lit = (ep[:, None] + hp > 0).astype(np.float64)
-            num = (scene.ops.vertex_mean @ (observed_albedo(bp, ep, hp, np.inf) * lit))[scene.of_obs]
-            den = (scene.ops.vertex_mean @ lit)[scene.of_obs]
-            alb[p] = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+            own = None
+            if cfg.albedo_rule == "edge":
+                own = observed_albedo(np.pi * radiance[p], scene.g_own[p], h_v[p], np.inf)
+            alb[p] = patch_mean_albedo(scene.ops.vertex_mean, observed_albedo(bp, ep, hp, np.inf), lit, own,
+                                       cfg.edge_tol)[scene.of_obs]
     return Interreflection(h, alb, rho)
+
+
+def patch_mean_albedo(vertex_mean: sp.csr_matrix, patch_albedo: np.ndarray, lit: np.ndarray,
+                      own: np.ndarray | None, tol: float) -> np.ndarray:
+    """A vertex's albedo [M, 3] from its lit (lit [U, 3] per channel) patches' eq. 9 albedos [U, 3] (4.2): their
+    mean, or with own [M, 3] (the vertex's own eq. 9 value) the mean weighted by exp(-d^2/2), d = |patch - own| /
+    (tol own) averaged over RGB, so that a texture edge is not blurred across while noise on a smooth albedo is
+    still averaged."""
+    if own is None:
+        num, den = vertex_mean @ (patch_albedo * lit), vertex_mean @ lit
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    op = vertex_mean.tocoo()
+    ref = own[op.row]
+    d = np.abs(patch_albedo[op.col] - ref).mean(axis=1) / (tol * np.maximum(ref.mean(axis=1), 1e-12))
+    w = lit[op.col] * np.exp(-0.5 * np.minimum(d, 30.0) ** 2)[:, None]
+    m = vertex_mean.shape[0]
+    den = np.stack([np.bincount(op.row, weights=w[:, c], minlength=m) for c in range(3)], axis=1)
+    num = np.stack([np.bincount(op.row, weights=w[:, c] * patch_albedo[op.col, c], minlength=m) for c in range(3)],
+                   axis=1)
+    return np.where(den > 1e-12, num / np.where(den > 1e-12, den, 1.0), own)
 
 
 def diffuse_equivalent(radiance: np.ndarray, g: np.ndarray, inter: Interreflection) -> np.ndarray:

@@ -87,6 +87,7 @@ class PhotonConfig:
     max_indirect_share: float = 0.5   # flag a point whose observed light is more than this share indirect
     min_indirect_share: float = 0.02  # joint fit: below this indirect share a point's lobe basis leaves out S
     rho_d_max: float = 1.0            # rho_d is kept <= this; a point that hits it is flagged
+    row_min_sources: int = 3          # 5.4's row interpolation of lobes needs this many measured lobes in the row
 
     def __post_init__(self) -> None:
         checks = [
@@ -109,6 +110,7 @@ class PhotonConfig:
             (0 < self.max_indirect_share <= 1, "max_indirect_share", "in (0, 1]"),
             (0 <= self.min_indirect_share < 1, "min_indirect_share", "in [0, 1)"),
             (self.rho_d_max > 0, "rho_d_max", "> 0"),
+            (self.row_min_sources >= 1, "row_min_sources", "an integer >= 1"),
         ]
         check_values(self, "photon", checks, PhotonConfigError)
 
@@ -170,10 +172,11 @@ def point_errors(radiance: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np
     return np.sum(np.where(mask[..., None], (radiance - pred) ** 2, 0.0), axis=(0, 2))
 
 
-def row_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int]
-             ) -> tuple[np.ndarray, np.ndarray]:
+def row_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
+             min_sources: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Paper 5.4: points without an estimate take the linear interpolation along their row of the cylindrical
-    image (wrapping in phi) between the source points; values [N, K], source [N] bool -> values, filled [N]."""
+    image (wrapping in phi) between the source points; values [N, K], source [N] bool -> values, filled [N].
+    A row with fewer than min_sources sources is left as it is (one odd estimate would set the whole row)."""
     n_rows, n_cols = shape
     out = np.array(values, np.float64)
     filled = np.zeros(len(values), bool)
@@ -181,7 +184,7 @@ def row_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: 
     for r in np.unique(rows[~source]):
         here = rows == r
         src, tgt = here & source, here & ~source
-        if not src.any():
+        if src.sum() < max(1, min_sources):
             continue
         for k in range(out.shape[1]):
             out[tgt, k] = np.interp(cols[tgt], cols[src], out[src, k], period=n_cols)
@@ -190,14 +193,11 @@ def row_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: 
 
 
 def lobe_prior(params: Params, measured: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
-               local: LocalConfig) -> tuple[np.ndarray, np.ndarray]:
-    """rho_s [N, 3] and sigma [N] where the lobe is measured, the row interpolation of those elsewhere (5.4), and
-    rho_s = 0, sigma_default where a row has no measured lobe."""
+               min_sources: int) -> tuple[np.ndarray, np.ndarray]:
+    """rho_s [N, 3] and sigma [N] where the lobe is measured, the row interpolation of those elsewhere (5.4); in a
+    row with fewer than min_sources measured lobes, the given lobes (the initial method's 3.2 fill) stay."""
     spec = np.concatenate([params[1], params[2][:, None]], axis=1)
-    out, filled = row_fill(spec, measured, pixels, shape)
-    none = ~measured & ~filled
-    out[none, :3] = 0.0
-    out[none, 3] = local.sigma_default
+    out, _ = row_fill(spec, measured, pixels, shape, min_sources)
     return out[:, :3], out[:, 3]
 
 
@@ -412,8 +412,8 @@ class JointDecision:
 
 
 def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalConfig,
-                   current: tuple[np.ndarray, np.ndarray], pixels: np.ndarray, shape: tuple[int, int]
-                   ) -> JointDecision:
+                   current: tuple[np.ndarray, np.ndarray], pixels: np.ndarray, shape: tuple[int, int],
+                   min_sources: int = 1) -> JointDecision:
     """Method I's rules on the joint fit: a lobe is kept when it lowers chi^2 by more than lobe_chi2, the data
     determine it (predicted sd of sigma and rho_s below max_rel_sd_sigma of their values) and the point has a
     usable T_both observation (the lobe itself is seen, as the paper requires); misfits are flagged.
@@ -445,11 +445,11 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     no_lobe = ~kept & (fit.n_obs >= 2) & near_mirror
     source = kept | no_lobe
     spec = np.concatenate([fit.ks, fit.sigma[:, None]], axis=1)
-    interp, filled = row_fill(spec, kept, pixels, shape)
+    interp, filled = row_fill(spec, kept, pixels, shape, min_sources)
     kd_c, chi2_c = diffuse_given_lobe(t, current[0], current[1])
     kd_r, chi2_r = diffuse_given_lobe(t, np.where(filled[:, None], interp[:, :3], current[0]),
                                       np.where(filled, interp[:, 3], current[1]))
-    use_row = filled & (chi2_r < 2 * chi2_c + local.lobe_chi2)
+    use_row = filled & (chi2_r < chi2_c + local.lobe_chi2)
     rs_p = np.where(use_row[:, None], interp[:, :3], current[0])
     sg_p = np.where(use_row, interp[:, 3], current[1])
     kd_p, chi2_p = np.where(use_row[:, None], kd_r, kd_c), np.where(use_row, chi2_r, chi2_c)
@@ -560,7 +560,7 @@ def estimate_photon(
     params = (np.clip(np.nan_to_num(params[0]), 0.0, cfg.rho_d_max), *params[1:])
     spec_ok = np.asarray(states[1]) == ESTIMATED
     if spec_ok.any():
-        params = (params[0], *lobe_prior(params, spec_ok, pixels, shape, local))
+        params = (params[0], *lobe_prior(params, spec_ok, pixels, shape, cfg.row_min_sources))
     d_state, s_state, notes = (np.array(x) for x in states)
     base_notes = clipped_notes(obs, images, sensor)
     total_sq = float(np.sum(radiance**2)) or 1.0
@@ -605,7 +605,7 @@ def estimate_photon(
         s_nodes[:, :, quiet] = 0.0
         terms = fit_terms(radiance, usable, sensor, obs, d, e_lamp, cur.incoming.e, s_nodes, nodes)
         fit = joint_fit(terms, local, (usable & (obs.cls == T_BOTH)).any(axis=0))
-        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape)
+        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape, cfg.row_min_sources)
         cand = (np.clip(dec.params[0], 0.0, cfg.rho_d_max), dec.params[1], dec.params[2])
         trial = None
         for h in (1.0, 0.5, 0.25):

@@ -21,7 +21,7 @@ import scipy.sparse.linalg as spla
 from estimation.config_table import check_values, config_from_table
 
 PER_COLUMN_MODES = ("none", "rescale", "model")   # how estimation/column_light.py carries light between columns
-ALBEDO_RULES = ("patch", "vertex")
+ALBEDO_RULES = ("patch", "edge", "vertex")
 TINY = 1e-12
 
 
@@ -40,7 +40,9 @@ class RadiosityConfig:
     per_column: str = "model"     # how v's radiosity is carried to u's column: model, rescale (paper), none
     model_passes: int = 1         # "model": re-estimates of the albedos the two model bounces use
     depth_jump: float = 0.1       # range step (m) up to which the radiosity surface bridges neighbours; 0: the rig's
-    albedo_rule: str = "patch"    # eq. 9 per patch then the mean of a vertex's patches (paper), or per vertex
+    albedo_rule: str = "edge"     # "patch": eq. 9 per patch then the mean of a vertex's patches (paper); "edge":
+                                  # that mean weighted by agreement with the vertex's own eq. 9 value; "vertex"
+    edge_tol: float = 0.1         # "edge": a patch counts with weight exp(-d^2/2), d = relative albedo difference/this
     r_max: float = 4.0            # largest Lambert / column rescaling factor (eq. 10) accepted
     min_mass: float = 1e-4        # form-factor mass below this: no patch sees another, interreflection skipped
     rho_max: float = 1.0          # forward solve: albedos above this are clipped to it and the points flagged
@@ -55,6 +57,7 @@ class RadiosityConfig:
             (self.per_column in PER_COLUMN_MODES, "per_column", " or ".join(repr(m) for m in PER_COLUMN_MODES)),
             (self.model_passes >= 1, "model_passes", "an integer >= 1"),
             (self.albedo_rule in ALBEDO_RULES, "albedo_rule", " or ".join(repr(m) for m in ALBEDO_RULES)),
+            (self.edge_tol > 0, "edge_tol", "> 0"),
             (self.depth_jump >= 0, "depth_jump", ">= 0 (0: the rig's mesh.depth_jump)"),
             (self.r_max >= 1, "r_max", ">= 1"),
             (0 <= self.min_mass < 1, "min_mass", "in [0, 1)"),

@@ -161,9 +161,10 @@ def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
     _, r = spot
     common = table3(r)
     assert common["photon"] < 0.8 * min(common["local"], common["radiosity"])   # measured 13.1 vs 21.7 (I), 25.1 (II)
-    for m in ("local", "radiosity", "photon"):
-        te = r[m]["truth_error"]["estimated"]
-        assert all(np.isfinite(te[k]["mean_rel"]) for k in ("rho_d", "rho_s", "sigma"))
+    te = {m: r[m]["truth_error"]["estimated"] for m in ("local", "radiosity", "photon")}
+    assert all(np.isfinite(e[k]["mean_rel"]) for e in te.values() for k in ("rho_d", "rho_s", "sigma"))
+    # method II's edge rule keeps the texture (the paper's patch mean blurs it: 27 % here)
+    assert te["radiosity"]["rho_d"]["mean_rel"] < te["local"]["rho_d"]["mean_rel"]    # measured 4.6 vs 5.7 %
 
 
 def test_cli_table_prints_table_three_with_every_method_rendered_by_the_photon_map(duck):
@@ -180,7 +181,9 @@ def test_joint_solver_error_never_increases_and_converges_within_ten_iterations(
     assert 1 <= len(its) - 1 <= 10
     assert all(b <= a for a, b in zip(chi2, chi2[1:], strict=False))            # its objective, by construction
     assert all(b <= a * 1.005 for a, b in zip(err, err[1:], strict=False))      # eq. 14 unweighted: within 0.5 %
-    assert err[-1] < 0.7 * err[0]
+    # from method II's start (0.125; 0.175 when 5.4's row interpolation still spread single odd lobes over whole
+    # rows, which this bound was first set against as 0.7) to 0.093 (the end is the same either way)
+    assert err[-1] < 0.8 * err[0]
     assert all(it["elapsed_s"] >= 0 for it in its)
 
 
@@ -189,8 +192,10 @@ def test_paper_variant_records_its_oscillating_curve(sessions):
     r = estimate_session(s, ["photon"], config(variant="paper", photons=100_000))["photon"]
     err = [it["error"] for it in r["iterations"]]
     assert len(err) == 51 and [it["iteration"] for it in r["iterations"]] == list(range(51))
-    assert err[-1] < err[0]
-    assert any(b > a for a, b in zip(err, err[1:], strict=False))     # the paper's oscillation (Fig. 24)
+    # its first step (a: rho_d with the specular term ignored) raises eq. 14 from method II's start, the steps after
+    # lower it again: 0.1207 -> 0.1291 -> 0.1209 (iteration 42), then it oscillates
+    assert err[1] > err[0] and min(err[2:]) < err[1]
+    assert any(b > a for a, b in zip(err[2:], err[3:], strict=False))     # the paper's oscillation (Fig. 24)
     assert r["best_iteration"] == int(np.argmin(err))
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from estimation.interreflection import observed_interreflection, radiosity_scene
+from estimation.interreflection import observed_interreflection, patch_mean_albedo, radiosity_scene
 from estimation.observe import observation_geometry
 from estimation.patches import grid_patches
 from estimation.radiosity import (
@@ -95,3 +95,35 @@ def test_radiosity_config_rejects_bad_values_naming_the_key():
     with pytest.raises(RadiosityConfigError, match="radiosity.cache"):
         radiosity_config_from_dict({"cache": 1})
     assert radiosity_config_from_dict({"tol": 1e-5, "cache": False}) == RadiosityConfig(tol=1e-5, cache=False)
+
+
+def edge_row():
+    """Six vertices along a line, each the mean of its two patches (ends: one), albedo 0.2 | 0.8 at a texture edge
+    between patches 2 and 3, with 2 % noise on the patch albedos."""
+    rows = [0, 1, 1, 2, 2, 3, 3, 4, 4, 5]
+    cols = [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+    op = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(6, 5))
+    op = sp.diags(1 / np.asarray(op.sum(axis=1)).ravel()) @ op
+    noise = 1 + 0.02 * np.array([1, -1, 1, -1, 1])[:, None]
+    patch = np.array([0.2, 0.2, 0.2, 0.8, 0.8])[:, None] * noise * np.ones((1, 3))
+    own = np.array([0.2, 0.2, 0.2, 0.8, 0.8, 0.8])[:, None] * np.ones((1, 3))
+    return op.tocsr(), patch, own
+
+
+def test_patch_rule_blurs_a_texture_edge_and_the_edge_rule_keeps_it():
+    op, patch, own = edge_row()
+    lit = np.ones_like(patch)
+    blurred = patch_mean_albedo(op, patch, lit, None, 0.1)
+    kept = patch_mean_albedo(op, patch, lit, own, 0.1)
+    assert blurred[3, 0] == pytest.approx((patch[2, 0] + patch[3, 0]) / 2)    # the paper's mean across the edge
+    assert np.abs(kept[:, 0] / own[:, 0] - 1).max() < 0.021                   # each side keeps its own albedo
+    assert abs(kept[1, 0] - 0.2) < 0.0021                                     # and noise is still averaged
+
+
+def test_edge_rule_ignores_unlit_patches():
+    op, patch, own = edge_row()
+    lit = np.ones_like(patch)
+    lit[0] = 0.0
+    kept = patch_mean_albedo(op, patch, lit, own, 0.1)
+    assert kept[1, 0] == pytest.approx(patch[1, 0])
+    assert np.array_equal(kept[0], own[0])        # no lit patch: the vertex's own value
