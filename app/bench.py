@@ -162,6 +162,9 @@ def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps
         out["radiosity_rays"] = {str(k): ray_sweep_entry(reps) for k, reps in sweep.items()}
     if photon_runs:
         out["photon_counts"] = {str(k): photon_sweep_entry(reps) for k, reps in photon_runs.items()}
+    table = (runs[0].get("photon") or {}).get("table3")
+    if table:
+        out["table3_photon_rendered"] = table["methods"]
     for m in methods:
         stages = runs[0][m]["wall_s"]
         med = {k: round(statistics.median(r[m]["wall_s"][k] for r in runs), 4) for k in stages}
@@ -210,6 +213,9 @@ def format_estimate(result: dict) -> str:
         lines.append(f"  {m}: total {w['total']:.2f} s, method {w['method_total']:.2f} s ({stages}); image error "
                      f"mean {img['mean']:.2f} var {img['variance']:.2f} rel RMSE {100 * img['relative_rmse']:.2f}%;"
                      f" truth (estimated pixels) {errs}")
+    if result.get("table3_photon_rendered"):
+        lines.append("  Table 3 as the paper (every method rendered by method III's photon map): " + ", ".join(
+            f"{m} mean {e['mean']:.2f} var {e['variance']:.1f}" for m, e in result["table3_photon_rendered"].items()))
     for k, r in result.get("radiosity_rays", {}).items():
         rho = "" if r["rho_d_mean_rel"] is None else f"rho_d error {100 * r['rho_d_mean_rel']:.2f}%, "
         lines.append(f"  radiosity at {k} rays/patch: total {r['total_s']:.2f} s (form factors "

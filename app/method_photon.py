@@ -127,7 +127,8 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     predicted = render_full(prep, model, at_points(prep, maps))
     wall["rerender"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    table = table3(prep, model, {**{k: v.maps for k, v in done.items() if k != "photon"}, "photon": maps})
+    earlier = {k: v.maps for k, v in done.items() if k != "photon"}
+    table = table3(prep, model, {**earlier, init_name: init.maps, "photon": maps})
     wall["table3"] = time.perf_counter() - t0
     report = {**photon_report(cfg, init_name, model, res, extra), "table3": table}
     return MethodOutput(maps, flags, predicted, wall, report)

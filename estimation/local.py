@@ -213,7 +213,8 @@ def _two_point_at(obs: Observations, radiance: np.ndarray, rho_d: np.ndarray, us
     return rho_s, sigma, state, notes
 
 
-def _nnls2(a11: np.ndarray, a12: np.ndarray, a22: np.ndarray, b1: np.ndarray, b2: np.ndarray, x2_max: float):
+def nnls2(a11: np.ndarray, a12: np.ndarray, a22: np.ndarray, b1: np.ndarray, b2: np.ndarray, x2_max: float
+          ) -> tuple[np.ndarray, np.ndarray]:
     """Solution of the 2x2 normal equations [[a11,a12],[a12,a22]] x = b with x >= 0 and x2 <= x2_max."""
     det = a11 * a22 - a12**2
     ok = det > 1e-12 * np.maximum(a11 * a22, 1e-300)
@@ -256,7 +257,7 @@ def _profile(sigma: np.ndarray, f: _Fixed, rho_s_max: float) -> tuple[np.ndarray
     a22 = np.sum(wg * g, axis=0)[:, None]
     b2 = np.einsum("pn,pnc->nc", g, f.wy)
     a11 = f.a11[:, None]
-    x1, x2 = _nnls2(a11, a12, a22, f.b1, b2, rho_s_max)
+    x1, x2 = nnls2(a11, a12, a22, f.b1, b2, rho_s_max)
     quad = a11 * x1**2 + 2 * a12 * x1 * x2 + a22 * x2**2
     res = f.yy - np.sum(2 * (x1 * f.b1 + x2 * b2) - quad, axis=1)
     return res, x1, x2

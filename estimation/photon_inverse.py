@@ -37,8 +37,8 @@ import numpy as np
 from estimation.config_table import check_values, config_from_table
 from estimation.local import (
     LocalConfig,
-    _nnls2,
     clipped_observations,
+    nnls2,
     radiance_sd,
     to_radiance,
     usable_observations,
@@ -327,7 +327,7 @@ def fit_at_sigma(t: FitTerms, sigma: np.ndarray, rho_s_max: float) -> tuple[np.n
     """
     g = specular_basis(t, sigma)
     a12, a22, b2 = np.sum(t.w * t.a * g, axis=0), np.sum(t.w * g * g, axis=0), np.sum(t.w * g * t.y, axis=0)
-    x1, x2 = _nnls2(t.a11, a12, a22, t.b1, b2, rho_s_max)
+    x1, x2 = nnls2(t.a11, a12, a22, t.b1, b2, rho_s_max)
     quad = t.a11 * x1**2 + 2 * a12 * x1 * x2 + a22 * x2**2
     return t.yy - np.sum(2 * (x1 * t.b1 + x2 * b2) - quad, axis=1), x1, x2
 

@@ -446,8 +446,8 @@ class Gather:
 
     kernel: sp.csr_matrix   # [P*G, M] float32 weights: kernel(d)/area * bin interpolation weight
     row_point: np.ndarray   # [nnz] int32 gather point of each entry (for its sigma)
-    inv_cos: np.ndarray     # [nnz] float32 1/max(cos(theta_in), GRAZING_COS)
-    theta_r: np.ndarray     # [nnz] float32
+    lobe_weight: np.ndarray  # [nnz] float32 kernel weight / max(cos(theta_in), GRAZING_COS)
+    half_theta2: np.ndarray  # [nnz] float32 -theta_r^2 / 2 (the lobe is exp(half_theta2 / sigma^2))
     gather_point: np.ndarray  # [G] surface point of each gather point
     nearest: np.ndarray     # [N] gather point each surface point takes its light from
     n_points: int
@@ -572,8 +572,9 @@ def gather_photons(
             x, k, d, cos_x, w_dir = x[ok], k[ok], d[ok], cos_x[ok], w_dir[ok]
             rows.append(p * g_n + x)
             cols_.append(k.astype(np.int32))
-            vals.append((kernel_weight(d, radius) * w_bin[x] * inv_area[x]).astype(np.float32))
-            icos.append((1.0 / np.maximum(cos_x, GRAZING_COS)).astype(np.float32))
+            w = kernel_weight(d, radius) * w_bin[x] * inv_area[x]
+            vals.append(w.astype(np.float32))
+            icos.append((w / np.maximum(cos_x, GRAZING_COS)).astype(np.float32))
             h = w_dir + vw[x]
             nh = np.einsum("ij,ij->i", nrm[x], h)
             thr.append(np.arctan2(np.sqrt(np.maximum(np.einsum("ij,ij->i", h, h) - nh * nh, 0.0)), nh)
@@ -590,7 +591,8 @@ def gather_photons(
     r, c, v, ic, th, rpt = r[o], c[o], v[o], ic[o], th[o], rpt[o]
     indptr = np.searchsorted(r, np.arange(n_lamps * g_n + 1))
     kernel = sp.csr_matrix((v, c, indptr), shape=(n_lamps * g_n, len(paths)))
-    return Gather(kernel, rpt, ic, th, np.asarray(gather_point), np.asarray(nearest), len(points), n_lamps, radius)
+    return Gather(kernel, rpt, ic, (-0.5 * th.astype(np.float32) ** 2).astype(np.float32), np.asarray(gather_point),
+                  np.asarray(nearest), len(points), n_lamps, radius)
 
 
 def indirect_irradiance(gather: Gather, powers: np.ndarray) -> np.ndarray:
@@ -603,10 +605,12 @@ def specular_gather(gather: Gather, powers: np.ndarray, sigma: np.ndarray) -> np
     point at its own point's sigma)."""
     k = gather.kernel
     if np.ndim(sigma) == 0 or np.all(sigma == np.ravel(sigma)[0]):
-        s = np.float32(max(float(np.ravel(sigma)[0]), 1e-6))
+        data = gather.half_theta2 * np.float32(1.0 / max(float(np.ravel(sigma)[0]), 1e-6) ** 2)
     else:
-        s = np.maximum(np.asarray(sigma)[gather.gather_point], 1e-6).astype(np.float32)[gather.row_point]
-    data = k.data * lobe(gather.theta_r, s) * gather.inv_cos
+        inv_s2 = (1.0 / np.maximum(np.asarray(sigma)[gather.gather_point], 1e-6) ** 2).astype(np.float32)
+        data = gather.half_theta2 * inv_s2[gather.row_point]
+    np.exp(data, out=data)
+    data *= gather.lobe_weight
     return gather.spread(sp.csr_matrix((data, k.indices, k.indptr), shape=k.shape) @ powers)
 
 

@@ -103,21 +103,29 @@ def scanned_fold_session(path, scene):
     vertex_point[pv[px]] = np.arange(len(px))
     params = (truth[0].reshape(-1, 3)[px], truth[1].reshape(-1, 3)[px], truth[2].reshape(-1)[px])
     renderer = Renderer(scanned_surface_scene(mesh.vertices, mesh.faces, mesh.normals, params, vertex_point), rig)
-    s = Session.create(path, rig, "scanned fold", scene=scene, seed=5)
-    s.write_range(rng.astype(np.float32))
+    return fold_session(path, rig, "scanned fold", scene, rng, truth, renderer, spp=64)
+
+
+def fold_session(path, rig, name, scene, range_image, truth, renderer, spp):
+    """A session of the fold lamps captured by `renderer`, with the given range scan and truth."""
+    s = Session.create(path, rig, name, scene=scene, seed=5)
+    s.write_range(range_image.astype(np.float32))
     s.write_truth(*truth)
     s.set_plan(list(FOLD_LAMPS))
-    opts = SimOptions(spp=64, bounces=3, noise="default", seed=5)
+    opts = SimOptions(spp=spp, bounces=3, noise="default", seed=5)
     for lamp in FOLD_LAMPS:
-        s.write_capture(lamp, simulated_capture(renderer, [lamp], opts, lamp), spp=64, bounces=3, noise="default")
+        s.write_capture(lamp, simulated_capture(renderer, [lamp], opts, lamp), spp=spp, bounces=3, noise="default")
     return s
 
 
 def test_glossy_fold_scanned_whole_rho_d_is_flat_with_method_three_where_method_two_is_biased(tmp_path):
     s = scanned_fold_session(tmp_path / "scanned", "vfold-glossy")
-    estimate_session(s, ["local", "radiosity", "photon"], config(photons=1_600_000, gap_cap=1.0))
+    # 32 lamp-angle bins: at 16 the bins' interpolation error is ~1 % of the indirect light at the fold-facing
+    # columns, half the budget (docs/photon.md)
+    estimate_session(s, ["local", "radiosity", "photon"], config(photons=1_600_000, column_bins=32, gap_cap=1.0))
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.9, -1.6, +1.4, -0.5, -0.5 %
+    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.9, -1.4, +1.0, +0.3, -0.1 %
+                                           # (photon seeds 1, 2: max 1.75, 1.7 %)
     assert ii.min() > 0.06                 # method II counts specular interreflection as albedo; measured +7..+13 %
 
 
@@ -210,6 +218,14 @@ def test_same_seed_same_result(sessions, tmp_path):
         assert np.array_equal(maps[0][k], maps[1][k], equal_nan=True)
 
 
+def test_photon_alone_renders_its_initial_method_in_table_three(sessions):
+    s = sessions("duck", 64, (53, 41, 1, 0, 59, 47), 16)
+    r = estimate_session(s, ["photon"], config(photons=20_000, joint_iterations=1))["photon"]
+    assert r["initial"] == "radiosity"
+    assert list(r["table3"]["methods"]) == ["radiosity", "photon"]
+    assert r["table3"]["methods"]["photon"]["mean"] == pytest.approx(r["image_error"]["mean"])
+
+
 def white_fold_session(path):
     """The paper's fold with albedo 0.95 everywhere (vgroove's faces): interreflection up to half the light.
 
@@ -224,14 +240,7 @@ def white_fold_session(path):
 
     scene = dataclasses.replace(get_scene("vfold"), material=material)
     renderer = Renderer(scene, rig)
-    s = Session.create(path, rig, "white-fold", scene="vfold", seed=5)
-    s.write_range(renderer.range_image().astype(np.float32))
-    s.write_truth(*renderer.truth())
-    s.set_plan(list(FOLD_LAMPS))
-    opts = SimOptions(spp=16, bounces=3, noise="default", seed=5)
-    for lamp in FOLD_LAMPS:
-        s.write_capture(lamp, simulated_capture(renderer, [lamp], opts, lamp), spp=16, bounces=3, noise="default")
-    return s
+    return fold_session(path, rig, "white-fold", "vfold", renderer.range_image(), renderer.truth(), renderer, spp=16)
 
 
 def test_bright_fold_stays_finite_bounded_and_flags_what_it_cannot_trust(tmp_path):
