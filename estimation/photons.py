@@ -460,8 +460,14 @@ class Gather:
         return len(self.gather_point)
 
     def spread(self, values: np.ndarray) -> np.ndarray:
-        """[P*G, 3] values at the gather points -> [P, N, 3] at every surface point."""
-        return values.reshape(self.n_lamps, self.n_gather, 3)[:, self.nearest]
+        """[P*G, 3] values at the gather points -> [P, N, 3] (float64) at every surface point."""
+        return values.reshape(self.n_lamps, self.n_gather, 3)[:, self.nearest].astype(np.float64)
+
+    def apply(self, weights: sp.csr_matrix, powers: np.ndarray) -> np.ndarray:
+        """weights [P*G, M] (float32, the kernel's pattern) times photon powers [M, 3], spread to [P, N, 3]; in
+        float32 (the kernel's precision; relative error ~1e-6, far below the photon noise), 2-3x faster than
+        letting the product upcast the whole kernel to float64."""
+        return self.spread(weights @ powers.astype(np.float32))
 
 
 def gather_points(points: np.ndarray, normals: np.ndarray, pixels: np.ndarray, n_cols: int, stride: int,
@@ -597,7 +603,7 @@ def gather_photons(
 
 def indirect_irradiance(gather: Gather, powers: np.ndarray) -> np.ndarray:
     """E [P, N, 3]: the indirect irradiance of every observation, the kernel estimate of eq. 13's I_x."""
-    return gather.spread(gather.kernel @ powers)
+    return gather.apply(gather.kernel, powers)
 
 
 def specular_gather(gather: Gather, powers: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -611,7 +617,7 @@ def specular_gather(gather: Gather, powers: np.ndarray, sigma: np.ndarray) -> np
         data = gather.half_theta2 * inv_s2[gather.row_point]
     np.exp(data, out=data)
     data *= gather.lobe_weight
-    return gather.spread(sp.csr_matrix((data, k.indices, k.indptr), shape=k.shape) @ powers)
+    return gather.apply(sp.csr_matrix((data, k.indices, k.indptr), shape=k.shape), powers)
 
 
 def indirect_radiance(e: np.ndarray, s: np.ndarray, cos_v: np.ndarray, rho_d: np.ndarray,
