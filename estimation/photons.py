@@ -553,6 +553,7 @@ def gather_photons(
     if boost is not None:
         inv_area = inv_area * boost[gather_point]
     rows, cols_, vals, icos, thr, rp = [], [], [], [], [], []
+    nrm32, vw32 = nrm.astype(np.float32), vw.astype(np.float32)   # the per-pair geometry in the stored precision
     order = np.lexsort((paths.bin, paths.lamp_row))
     key = paths.lamp_row[order].astype(np.int64) * bins + paths.bin[order]
     starts = np.searchsorted(key, np.arange(n_lamps * bins))
@@ -571,20 +572,19 @@ def gather_photons(
             if len(pairs) == 0:
                 continue
             x, k, d = q[pairs["i"]], ph[pairs["j"]], pairs["v"]
-            nx = nrm[x]
-            w_dir = paths.direction[k].astype(np.float64)
+            nx = nrm32[x]
+            w_dir = paths.direction[k]
             cos_x = np.einsum("ij,ij->i", nx, w_dir)
             ok = (cos_x > COS_EPS) & (np.einsum("ij,ij->i", nx, paths.normal[k]) > cos_compat)
             x, k, d, cos_x, w_dir = x[ok], k[ok], d[ok], cos_x[ok], w_dir[ok]
             rows.append(p * g_n + x)
             cols_.append(k.astype(np.int32))
-            w = kernel_weight(d, radius) * w_bin[x] * inv_area[x]
-            vals.append(w.astype(np.float32))
-            icos.append((w / np.maximum(cos_x, GRAZING_COS)).astype(np.float32))
-            h = w_dir + vw[x]
-            nh = np.einsum("ij,ij->i", nrm[x], h)
-            thr.append(np.arctan2(np.sqrt(np.maximum(np.einsum("ij,ij->i", h, h) - nh * nh, 0.0)), nh)
-                       .astype(np.float32))
+            w = (kernel_weight(d, radius) * w_bin[x] * inv_area[x]).astype(np.float32)
+            vals.append(w)
+            icos.append(w / np.maximum(cos_x, np.float32(GRAZING_COS)))
+            h = w_dir + vw32[x]
+            nh = np.einsum("ij,ij->i", nx[ok], h)
+            thr.append(np.arctan2(np.sqrt(np.maximum(np.einsum("ij,ij->i", h, h) - nh * nh, 0.0)), nh))
             rp.append(x.astype(np.int32))
     if rows:
         r, c, v = np.concatenate(rows), np.concatenate(cols_), np.concatenate(vals)
