@@ -127,8 +127,9 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     predicted = render_full(prep, model, at_points(prep, maps))
     wall["rerender"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    earlier = {k: v.maps for k, v in done.items() if k != "photon"}
-    table = table3(prep, model, {**earlier, init_name: init.maps, "photon": maps})
+    earlier = {k: render_full(prep, model, at_points(prep, v.maps)) for k, v in {**done, init_name: init}.items()
+               if k != "photon"}
+    table = table3(prep, {**earlier, "photon": predicted})
     wall["table3"] = time.perf_counter() - t0
     report = {**photon_report(cfg, init_name, model, res, extra), "table3": table}
     return MethodOutput(maps, flags, predicted, wall, report)
@@ -139,13 +140,13 @@ TABLE3_RENDERER = ("every method's estimate rendered with all interreflections b
                    "Table 3")
 
 
-def table3(prep: Prepared, model: PhotonModel, maps: dict[str, dict[str, np.ndarray]]) -> dict:
-    """The paper's Table 3: image error (mean, variance, relative RMSE) of every method's maps, all rendered by
-    the same full-interreflection renderer (this run's photon model), on the same usable pixels."""
+def table3(prep: Prepared, rendered: dict[str, np.ndarray]) -> dict:
+    """The paper's Table 3: image error (mean, variance, relative RMSE) of every method's captures [P, N, 3] as
+    rendered by the same full-interreflection renderer (this run's photon model, render_full), same pixels."""
     captured, usable = captured_radiance(prep)
     out = {}
-    for name, m in maps.items():
-        err = image_error(captured, render_full(prep, model, at_points(prep, m)), usable)
+    for name, pred in rendered.items():
+        err = image_error(captured, pred, usable)
         out[name] = {k: err[k] for k in ("mean", "variance", "relative_rmse")}
     return {"renderer": TABLE3_RENDERER, "methods": out}
 
