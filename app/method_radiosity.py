@@ -208,7 +208,7 @@ def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, 
     wall["interreflection"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     est = estimate_radiosity(obs, prep.images, scene, inter, rig.sensor, local_cfg,
-                             fill_function(prep, local_cfg.window)).result
+                             fill_function(prep, local_cfg.window), cfg.lobe_rho_d).result
     wall["radiosity"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     maps, flags = fill_and_flag(prep, est.rho_d, est.rho_s, est.sigma, est.diffuse_state, est.specular_state,

@@ -45,7 +45,7 @@ from estimation.radiosity import (
     unit_irradiance,
 )
 from estimation.rig import RigConfig, SensorConfig, lamp_positions
-from estimation.states import NOTE_CLIPPED_EXCLUDED
+from estimation.states import ESTIMATED, NOTE_CLIPPED_EXCLUDED
 from estimation.surface import GridMesh
 
 
@@ -216,8 +216,13 @@ class RadiosityEstimate:
 
 def estimate_radiosity(obs: Observations, images: np.ndarray, scene: RadiosityScene, inter: Interreflection,
                        sensor: SensorConfig, cfg: LocalConfig,
-                       fill_diffuse: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> RadiosityEstimate:
-    """rho_d from eq. 9 through method I's rule, then rho_s, sigma from the interreflection-free residual (4.3)."""
+                       fill_diffuse: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                       lobe_rho_d: str = "fit") -> RadiosityEstimate:
+    """rho_d from eq. 9 through method I's rule, then rho_s, sigma from the interreflection-free residual (4.3).
+
+    lobe_rho_d "fit": where that residual's fit keeps a lobe, rho_d is the one fitted with it, so albedo and lobe
+    explain the same observations (eq. 9's patch radiosity there holds some of the glint); "eq9": eq. 9's
+    everywhere (the paper)."""
     radiance = np.asarray(images, np.float64) / sensor.gain
     g = scene.g_obs
     first = estimate_local(obs, as_recorded(images, diffuse_equivalent(radiance, g, inter), sensor), sensor, cfg,
@@ -228,7 +233,10 @@ def estimate_radiosity(obs: Observations, images: np.ndarray, scene: RadiositySc
                                                                                 inter.irradiance), sensor),
                             sensor, cfg, fill_diffuse)
     notes = second.notes | (first.notes & NOTE_CLIPPED_EXCLUDED)
-    result = LocalResult(first.rho_d, second.rho_s, second.sigma, first.diffuse_state, second.specular_state,
+    lobe = (second.specular_state == ESTIMATED) & (second.diffuse_state == ESTIMATED) & (lobe_rho_d == "fit")
+    rho_d = np.where(lobe[:, None], second.rho_d, first.rho_d)
+    d_state = np.where(lobe, second.diffuse_state, first.diffuse_state)
+    result = LocalResult(rho_d, second.rho_s, second.sigma, d_state, second.specular_state,
                          notes, second.sd_sigma)
     return RadiosityEstimate(result, first, second)
 

@@ -22,6 +22,7 @@ from estimation.config_table import check_values, config_from_table
 
 PER_COLUMN_MODES = ("none", "rescale", "model")   # how estimation/column_light.py carries light between columns
 ALBEDO_RULES = ("patch", "edge", "vertex")
+LOBE_RHO_D = ("fit", "eq9")
 TINY = 1e-12
 
 
@@ -43,6 +44,7 @@ class RadiosityConfig:
     albedo_rule: str = "edge"     # "patch": eq. 9 per patch then the mean of a vertex's patches (paper); "edge":
                                   # that mean weighted by agreement with the vertex's own eq. 9 value; "vertex"
     edge_tol: float = 0.1         # "edge": a patch counts with weight exp(-d^2/2), d = relative albedo difference/this
+    lobe_rho_d: str = "fit"       # where a lobe is estimated, rho_d: "fit" (fitted with the lobe, 4.3), "eq9" (paper)
     r_max: float = 4.0            # largest Lambert / column rescaling factor (eq. 10) accepted
     min_mass: float = 1e-4        # form-factor mass below this: no patch sees another, interreflection skipped
     rho_max: float = 1.0          # forward solve: albedos above this are clipped to it and the points flagged
@@ -58,6 +60,7 @@ class RadiosityConfig:
             (self.model_passes >= 1, "model_passes", "an integer >= 1"),
             (self.albedo_rule in ALBEDO_RULES, "albedo_rule", " or ".join(repr(m) for m in ALBEDO_RULES)),
             (self.edge_tol > 0, "edge_tol", "> 0"),
+            (self.lobe_rho_d in LOBE_RHO_D, "lobe_rho_d", " or ".join(repr(m) for m in LOBE_RHO_D)),
             (self.depth_jump >= 0, "depth_jump", ">= 0 (0: the rig's mesh.depth_jump)"),
             (self.r_max >= 1, "r_max", ">= 1"),
             (0 <= self.min_mass < 1, "min_mass", "in [0, 1)"),

@@ -168,11 +168,14 @@ def test_duck_image_error_of_method_three_below_one_and_two(duck):
 def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
     _, r = spot
     common = table3(r)
-    assert common["photon"] < 0.8 * min(common["local"], common["radiosity"])   # measured 13.1 vs 21.7 (I), 25.1 (II)
+    assert common["photon"] < 0.8 * min(common["local"], common["radiosity"])   # measured 14.2 vs 21.7 (I), 21.0 (II)
+    # Table 3's order II < I: with rho_d fitted together with the lobes method II keeps (radiosity.lobe_rho_d
+    # "fit"); eq. 9's albedo at those points gave 22.3
+    assert common["radiosity"] < common["local"]
     te = {m: r[m]["truth_error"]["estimated"] for m in ("local", "radiosity", "photon")}
     assert all(np.isfinite(e[k]["mean_rel"]) for e in te.values() for k in ("rho_d", "rho_s", "sigma"))
     # method II's edge rule keeps the texture (the paper's patch mean blurs it: 27 % here)
-    assert te["radiosity"]["rho_d"]["mean_rel"] < te["local"]["rho_d"]["mean_rel"]    # measured 4.6 vs 5.7 %
+    assert te["radiosity"]["rho_d"]["mean_rel"] < te["local"]["rho_d"]["mean_rel"]    # measured 4.7 vs 5.7 %
 
 
 def test_cli_table_prints_table_three_with_every_method_rendered_by_the_photon_map(duck):

@@ -94,6 +94,8 @@ def test_radiosity_config_rejects_bad_values_naming_the_key():
         radiosity_config_from_dict({"rays": 8})
     with pytest.raises(RadiosityConfigError, match="radiosity.cache"):
         radiosity_config_from_dict({"cache": 1})
+    with pytest.raises(RadiosityConfigError, match="radiosity.lobe_rho_d"):
+        radiosity_config_from_dict({"lobe_rho_d": "both"})
     assert radiosity_config_from_dict({"tol": 1e-5, "cache": False}) == RadiosityConfig(tol=1e-5, cache=False)
 
 
