@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pymodbus.client import ModbusTcpClient
+from labkit import lamps_on_the_wire, quick_lab_config, quick_sim_config
 
-from drivers.config import LabConfig, load_lab_config
+from drivers.config import LabConfig
 from drivers.digitizer import Digitizer
 from drivers.lamp_bank import LampBank
-from sim.lab import SimLab, SimLabConfig, load_sim_config
+from sim.lab import SimLab, SimLabConfig
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 ROWS, COLS = 4, 60
 
 
@@ -32,22 +30,14 @@ def texture_hook(lamps: frozenset[int]) -> np.ndarray:
 
 
 def fast_sim_config(tmp_path: Path, **overrides: object) -> SimLabConfig:
-    """lab-sim.toml with a quick turn and a per-test drop folder."""
-    base = load_sim_config(CONFIGS / "lab-sim.toml")
-    values: dict[str, object] = {"scan_seconds": 0.15, "progress_steps": 5, "home_seconds": 0.02,
-                                 "drop_folder": str(tmp_path / "drop")}
-    values.update(overrides)
-    return dataclasses.replace(base, **values)
+    """labkit's quick lab with a turn slow enough to show progress, and a per-test drop folder."""
+    return quick_sim_config(tmp_path, **{"scan_seconds": 0.15, "progress_steps": 5, "home_seconds": 0.02,
+                                         **overrides})
 
 
 def fast_lab_config(lab: SimLab, **bank: object) -> LabConfig:
     """lab-sim.toml's driver side pointed at `lab`, with short timeouts."""
-    cfg = load_lab_config(CONFIGS / "lab-sim.toml").with_endpoints(**lab.endpoints())
-    dig = dataclasses.replace(cfg.digitizer, timeout=0.2, retries=2, retry_delay=0.02, progress_timeout=0.4,
-                              scan_timeout=5.0, image_timeout=1.0, image_settle=0.0, home_timeout=1.0)
-    values: dict[str, object] = {"timeout": 0.2, "retries": 2, "inter_frame_delay": 0.001, "max_on_time": 30.0}
-    values.update(bank)
-    return LabConfig(dig, dataclasses.replace(cfg.lamp_bank, **values))
+    return quick_lab_config(lab, **{"max_on_time": 30.0, **bank})
 
 
 @pytest.fixture
@@ -92,19 +82,4 @@ def bank(lab_config: LabConfig) -> Iterator[LampBank]:
 @pytest.fixture
 def wire_lamps(lab: SimLab) -> Callable[[], list[int]]:
     """Lamps on, as read back over Modbus by a separate plain pymodbus client."""
-
-    def read() -> list[int]:
-        host, port = lab.modbus_address
-        client = ModbusTcpClient(host, port=port, timeout=1, retries=0)
-        assert client.connect()
-        try:
-            bits = {}
-            for unit in lab.lamp_state.units:
-                rr = client.read_coils(0, count=lab.config.board_coils, device_id=unit)
-                assert not rr.isError(), rr
-                bits[unit] = rr.bits
-            return [lamp for lamp, (unit, coil) in enumerate(lab.config.mapping) if bits[unit][coil]]
-        finally:
-            client.close()
-
-    return read
+    return lambda: lamps_on_the_wire(lab)

@@ -1,4 +1,5 @@
-"""Helpers for the acquisition tests: a quick simulated lab on a real pty and loopback socket, coils read back."""
+"""Helpers for the acquisition and driver tests: a quick simulated lab on a real pty and loopback socket, coils read
+back."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pymodbus.client import ModbusTcpClient
 from drivers.config import LabConfig, load_lab_config
 from sim.lab import SimLab, SimLabConfig, load_sim_config
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 LAB_SIM = CONFIGS / "lab-sim.toml"
 QUICK_SIM = {"scan_seconds": 0.05, "progress_steps": 2, "home_seconds": 0.01}
 QUICK_DIGITIZER = {"timeout": 0.2, "retries": 2, "retry_delay": 0.02, "progress_timeout": 0.4, "scan_timeout": 5.0,
@@ -19,16 +20,17 @@ QUICK_DIGITIZER = {"timeout": 0.2, "retries": 2, "retry_delay": 0.02, "progress_
 QUICK_BANK = {"timeout": 0.2, "retries": 2, "inter_frame_delay": 0.001}
 
 
-def quick_sim_config(tmp_path: Path) -> SimLabConfig:
-    """lab-sim.toml with a quick turn and a drop folder in tmp_path."""
-    return dataclasses.replace(load_sim_config(LAB_SIM), drop_folder=str(tmp_path / "drop"), **QUICK_SIM)
+def quick_sim_config(tmp_path: Path, **overrides: object) -> SimLabConfig:
+    """lab-sim.toml with a quick turn and a drop folder in tmp_path (and any other [sim] values)."""
+    values = {**QUICK_SIM, "drop_folder": str(tmp_path / "drop"), **overrides}
+    return dataclasses.replace(load_sim_config(LAB_SIM), **values)
 
 
-def quick_lab_config(lab: SimLab) -> LabConfig:
-    """lab-sim.toml's driver side pointed at `lab`, with short timeouts."""
+def quick_lab_config(lab: SimLab, **bank: object) -> LabConfig:
+    """lab-sim.toml's driver side pointed at `lab`, with short timeouts (and any other [lamp_bank] values)."""
     cfg = load_lab_config(LAB_SIM).with_endpoints(**lab.endpoints())
     return LabConfig(dataclasses.replace(cfg.digitizer, **QUICK_DIGITIZER),
-                     dataclasses.replace(cfg.lamp_bank, **QUICK_BANK))
+                     dataclasses.replace(cfg.lamp_bank, **{**QUICK_BANK, **bank}))
 
 
 def quick_lab_toml(tmp_path: Path) -> Path:
