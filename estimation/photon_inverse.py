@@ -414,9 +414,10 @@ class JointDecision:
 def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalConfig,
                    current: tuple[np.ndarray, np.ndarray], pixels: np.ndarray, shape: tuple[int, int],
                    min_sources: int = 1) -> JointDecision:
-    """Method I's rules on the joint fit: a lobe is kept when it lowers chi^2 by more than lobe_chi2, the data
-    determine it (predicted sd of sigma and rho_s below max_rel_sd_sigma of their values) and the point has a
-    usable T_both observation (the lobe itself is seen, as the paper requires); misfits are flagged.
+    """Method I's rules on the joint fit: a lobe is kept when it lowers chi^2 by more than lobe_chi2 (times the
+    fit's reduced chi^2 where that is above 1), the data determine it (predicted sd of sigma and rho_s below
+    max_rel_sd_sigma of their values) and the point has a usable T_both observation (the lobe itself is seen, as
+    the paper requires); misfits are flagged.
 
     Where no lobe is measured, the point takes the row interpolation of the kept lobes (paper 5.4) unless that
     explains its observations worse than its `current` lobe by more than lobe_chi2, and only rho_d is fitted with
@@ -440,7 +441,11 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     determined = ((sd_sigma < rel * fit.sigma) & (sd_ks < rel * fit.ks.mean(axis=1))
                   & (sd_kd < local.max_rel_sd_rho_d * fit.kd.mean(axis=1)))
     inside = (fit.sigma > local.sigma_min * 1.001) & (fit.sigma < local.sigma_max * 0.999)   # not at a search bound
-    kept = (gain > local.lobe_chi2) & sane & measured & determined & inside
+    # the gain must beat lobe_chi2 in units of the fit's own reduced chi^2 where that exceeds 1 (the residuals
+    # are then model error, not sensor noise, and a broad lobe that absorbs some of it takes albedo with it;
+    # measured on the duck: such lobes gain 10 reduced-chi^2 units at the median, lobes of the truth's width 1200)
+    reduced = fit.chi2 / np.maximum(3 * fit.n_obs - 7, 1)
+    kept = (gain > local.lobe_chi2 * np.maximum(reduced, 1.0)) & sane & measured & determined & inside
     near_mirror = np.where(usable, obs.theta_r, np.inf).min(axis=0) <= math.radians(local.detect_theta_deg)
     no_lobe = ~kept & (fit.n_obs >= 2) & near_mirror
     source = kept | no_lobe

@@ -133,7 +133,7 @@ def test_glossy_fold_with_unscanned_surface_method_three_halves_method_two_bias(
     s, _ = folds["vfold-glossy"]
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
     # the unscanned half of the faces is approximated by the gap boost (docs/photon.md): not within 2 %
-    assert np.abs(iii).mean() < 0.5 * np.abs(ii).mean()   # measured 5.3 % vs 14.3 %
+    assert np.abs(iii).mean() < 0.5 * np.abs(ii).mean()   # measured 2.3 % vs 14.3 %
     assert ii.min() > 0.08                                 # Fig. 21's bias of method II
 
 
@@ -147,11 +147,11 @@ def test_diffuse_fold_methods_two_and_three_agree(folds):
 def test_duck_image_error_of_method_three_below_one_and_two(duck):
     _, r = duck
     img = {m: r[m]["image_error"]["mean"] for m in ("local", "radiosity", "photon")}
-    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 11.2 vs 11.9 (II), 12.0 (I)
+    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.9 vs 11.7 (II), 12.0 (I)
     common = table3(r)
     assert common["photon"] == pytest.approx(img["photon"])                # III's own renderer is the common one
-    assert common["photon"] < 0.95 * common["radiosity"]                    # measured 11.2 vs 12.4
-    assert common["radiosity"] < 0.95 * common["local"]                     # measured 12.4 vs 14.1
+    assert common["photon"] < 0.95 * common["radiosity"]                    # measured 10.9 vs 12.1
+    assert common["radiosity"] < 0.95 * common["local"]                     # measured 12.1 vs 14.1
     s = duck[0]
     truth = s.read_truth()[0]
 
@@ -163,6 +163,20 @@ def test_duck_image_error_of_method_three_below_one_and_two(duck):
     # parameter errors against truth (reported for all three): III's median rho_d error is method I's (1.95 vs
     # 1.94 %), II's is lower (0.9 %): docs/photon.md
     assert median_rel("photon") < 0.03 and median_rel("radiosity") < median_rel("local")
+
+
+def test_duck_rho_d_of_method_three_has_no_tail_of_lobes_that_took_albedo(duck):
+    # lobes of 0.4-0.9 rad that absorbed model error (gain ~10 reduced-chi^2 units) took up to 90 % of some points'
+    # albedo and, through 5.4's row interpolation, their rows': a lobe must now gain lobe_chi2 x reduced chi^2
+    s = duck[0]
+    truth = s.read_truth()
+    ok = np.isfinite(truth[2]) & (truth[0].mean(-1) > 0.02)
+    res = {m: s.read_results(m) for m in ("local", "radiosity", "photon")}
+    for r in res.values():
+        ok &= diffuse_state(r.flags) == ESTIMATED
+    err = np.abs(res["photon"].params["rho_d"] - truth[0]).mean(-1)[ok] / truth[0].mean(-1)[ok]
+    assert err.mean() < 0.03                    # measured 2.65 % on the 3631 points all three estimate (was 3.5 %)
+    assert (err > 0.2).sum() < 0.02 * ok.sum()  # measured 46 points (lobes > 0.35 rad: 54); was 125 (190)
 
 
 def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
