@@ -233,11 +233,11 @@ def estimate_radiosity(obs: Observations, images: np.ndarray, scene: RadiositySc
                                                                                 inter.irradiance), sensor),
                             sensor, cfg, fill_diffuse)
     notes = second.notes | (first.notes & NOTE_CLIPPED_EXCLUDED)
-    lobe = (second.specular_state == ESTIMATED) & (second.diffuse_state == ESTIMATED) & (lobe_rho_d == "fit")
-    rho_d = np.where(lobe[:, None], second.rho_d, first.rho_d)
-    d_state = np.where(lobe, second.diffuse_state, first.diffuse_state)
-    result = LocalResult(rho_d, second.rho_s, second.sigma, d_state, second.specular_state,
-                         notes, second.sd_sigma)
+    rho_d, d_state = first.rho_d, first.diffuse_state
+    if lobe_rho_d == "fit":
+        lobe = (second.specular_state == ESTIMATED) & (second.diffuse_state == ESTIMATED)
+        rho_d, d_state = np.where(lobe[:, None], second.rho_d, rho_d), np.where(lobe, second.diffuse_state, d_state)
+    result = LocalResult(rho_d, second.rho_s, second.sigma, d_state, second.specular_state, notes, second.sd_sigma)
     return RadiosityEstimate(result, first, second)
 
 
