@@ -13,11 +13,11 @@ import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from app.acquisition_config import AcquisitionConfig, parse_acquisition_config
 from app.turntable import SimTurntable
+from drivers.closing import ClosesOnExit
 from drivers.config import LabConfig, parse_lab_config
 from drivers.digitizer import Digitizer, Identity
 from drivers.errors import ConfigError
@@ -76,8 +76,10 @@ def open_lab(spec: LabSpec, turntable: SimTurntable | None, **sim_overrides: Any
         yield spec.devices.with_endpoints(**lab.endpoints())
 
 
-class LabDevices:
+class LabDevices(ClosesOnExit):
     """The connected digitizer and lamp bank; closing (also on every error) switches every lamp off."""
+
+    device = "lab"   # its name in the log
 
     def __init__(self, digitizer: Digitizer, lamp_bank: LampBank, identity: Identity) -> None:
         self.digitizer, self.lamp_bank, self.identity = digitizer, lamp_bank, identity
@@ -115,17 +117,6 @@ class LabDevices:
 
     def __enter__(self) -> LabDevices:
         return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-            return
-        try:
-            self.close()
-        except Exception as cleanup:  # never mask the error that is already propagating
-            log.error("closing the lab after %r failed: %s", exc, cleanup)
 
 
 def _recover(digitizer: Digitizer) -> None:

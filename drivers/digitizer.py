@@ -8,11 +8,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import StrEnum
 from pathlib import Path
-from types import TracebackType
 
 import serial
 
 from drivers import dropfolder
+from drivers.closing import ClosesOnExit
 from drivers.config import DigitizerConfig
 from drivers.digitizer_protocol import (
     MAX_LINE,
@@ -95,7 +95,7 @@ class _Garbled:
     detail: str
 
 
-class Digitizer:
+class Digitizer(ClosesOnExit):
     """Thin client of the digitizer's line protocol over a serial port or pyserial URL."""
 
     def __init__(self, config: DigitizerConfig, port: str | None = None) -> None:
@@ -117,11 +117,6 @@ class Digitizer:
 
     def __enter__(self) -> Digitizer:
         return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         """Close the port (idempotent)."""

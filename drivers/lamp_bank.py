@@ -9,9 +9,9 @@ import threading
 import time
 import weakref
 from collections.abc import Callable, Iterable
-from types import TracebackType
 from typing import Any
 
+from drivers.closing import ClosesOnExit
 from drivers.config import LampBankConfig
 from drivers.errors import (
     ConfigError,
@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 RETRYABLE = (DeviceTimeout, Disconnected, DeviceBusy, ProtocolError)  # coil reads/writes are idempotent
 
 
-class LampBank:
+class LampBank(ClosesOnExit):
     """One coil per lamp through a relay-board profile; every switch is read back."""
 
     def __init__(self, config: LampBankConfig, transport: ModbusTransport | None = None) -> None:
@@ -53,17 +53,6 @@ class LampBank:
         if not self._connected:
             self.connect()
         return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-            return
-        try:
-            self.close()
-        except Exception as cleanup:  # never mask the error that is already propagating
-            log.error("%s: close after %r failed: %s", self.device, exc, cleanup)
 
     # ------------------------------------------------------------------ API
     @property
