@@ -115,9 +115,6 @@ class LabDevices(ClosesOnExit):
         finally:
             self.digitizer.close()
 
-    def __enter__(self) -> LabDevices:
-        return self
-
 
 def _recover(digitizer: Digitizer) -> None:
     """Leave what a crashed run may have left: abort a running scan, clear a fault."""

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import logging
 from types import TracebackType
+from typing import Self
 
 
 class ClosesOnExit:
-    """Mixin for a device with `device` (its name) and `close()`: `with` closes it on every exit; when an error is
-    already propagating, a close that fails too is logged rather than raised over it."""
+    """Mixin for a device with `device` (its name) and `close()`: `with` gives the device and closes it on every
+    exit; when an error is already propagating, a close that fails too is logged rather than raised over it."""
 
     device: str
 
     def close(self) -> None:
         """Release the device (subclasses; idempotent)."""
         raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None

@@ -115,9 +115,6 @@ class Digitizer(ClosesOnExit):
         except (serial.SerialException, OSError, ValueError) as exc:
             raise Disconnected(self.device, "open port", str(exc)) from exc
 
-    def __enter__(self) -> Digitizer:
-        return self
-
     def close(self) -> None:
         """Close the port (idempotent)."""
         if self._port.is_open:

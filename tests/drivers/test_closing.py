@@ -13,9 +13,6 @@ class FailingClose(ClosesOnExit):
     def __init__(self) -> None:
         self.closed = 0
 
-    def __enter__(self) -> "FailingClose":
-        return self
-
     def close(self) -> None:
         self.closed += 1
         raise OSError("port gone")
