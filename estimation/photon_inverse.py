@@ -57,6 +57,7 @@ from estimation.states import (
 
 VARIANTS = ("paper", "joint")
 INITIALS = ("auto", "radiosity", "local")
+LOBE_FILLS = ("median", "row")
 
 
 class PhotonConfigError(ValueError):
@@ -87,7 +88,10 @@ class PhotonConfig:
     max_indirect_share: float = 0.5   # flag a point whose observed light is more than this share indirect
     min_indirect_share: float = 0.02  # joint fit: below this indirect share a point's lobe basis leaves out S
     rho_d_max: float = 1.0            # rho_d is kept <= this; a point that hits it is flagged
-    row_min_sources: int = 3          # 5.4's row interpolation of lobes needs this many measured lobes in the row
+    row_min_sources: int = 3          # the lobe fill needs this many measured lobes in the row (window)
+    lobe_fill: str = "median"         # lobes not measured: "median" of the nearest measured (neighbour_fill), "row"
+    lobe_fill_nearest: int = 8        # median: of this many nearest measured lobes
+    lobe_fill_rows: int = 2           # median: within this many rows of the point
 
     def __post_init__(self) -> None:
         checks = [
@@ -111,6 +115,9 @@ class PhotonConfig:
             (0 <= self.min_indirect_share < 1, "min_indirect_share", "in [0, 1)"),
             (self.rho_d_max > 0, "rho_d_max", "> 0"),
             (self.row_min_sources >= 1, "row_min_sources", "an integer >= 1"),
+            (self.lobe_fill in LOBE_FILLS, "lobe_fill", "'median' or 'row'"),
+            (self.lobe_fill_nearest >= 1, "lobe_fill_nearest", "an integer >= 1"),
+            (self.lobe_fill_rows >= 0, "lobe_fill_rows", "an integer >= 0"),
         ]
         check_values(self, "photon", checks, PhotonConfigError)
 
@@ -192,12 +199,46 @@ def row_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: 
     return out, filled
 
 
+def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
+                   min_sources: int = 1, nearest: int = 8, rows: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Beyond 5.4: points without an estimate take the median of the `nearest` source points within `rows` rows
+    of theirs (grid distance, wrapping in phi), channel by channel; values [N, K], source [N] bool -> values,
+    filled [N]. Robust where 5.4's interpolation copies the two nearest single estimates: a window with fewer
+    than min_sources sources is left as it is."""
+    n_rows, n_cols = shape
+    out = np.array(values, np.float64)
+    filled = np.zeros(len(values), bool)
+    r_of, c_of = pixels // n_cols, pixels % n_cols
+    for r in np.unique(r_of[~source]):
+        tgt = np.nonzero((r_of == r) & ~source)[0]
+        src = np.nonzero(source & (np.abs(r_of - r) <= rows))[0]
+        if len(src) < max(1, min_sources):
+            continue
+        dc = np.abs(c_of[tgt][:, None] - c_of[src][None])
+        dist = np.hypot(np.minimum(dc, n_cols - dc), (r_of[src] - r)[None])
+        k = min(nearest, len(src))
+        near = np.argpartition(dist, k - 1, axis=1)[:, :k]
+        out[tgt] = np.median(values[src][near], axis=1)
+        filled[tgt] = True
+    return out, filled
+
+
+def fill_lobes(spec: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
+               cfg: PhotonConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The lobes [N, 4] (rho_s RGB, sigma) of the points without a measured one, by cfg.lobe_fill: "row" (the
+    paper's 5.4 interpolation along the row) or "median" (neighbour_fill); -> values, filled [N]."""
+    if cfg.lobe_fill == "row":
+        return row_fill(spec, source, pixels, shape, cfg.row_min_sources)
+    return neighbour_fill(spec, source, pixels, shape, cfg.row_min_sources, cfg.lobe_fill_nearest,
+                          cfg.lobe_fill_rows)
+
+
 def lobe_prior(params: Params, measured: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
-               min_sources: int) -> tuple[np.ndarray, np.ndarray]:
-    """rho_s [N, 3] and sigma [N] where the lobe is measured, the row interpolation of those elsewhere (5.4); in a
-    row with fewer than min_sources measured lobes, the given lobes (the initial method's 3.2 fill) stay."""
+               cfg: PhotonConfig) -> tuple[np.ndarray, np.ndarray]:
+    """rho_s [N, 3] and sigma [N] where the lobe is measured, the fill of those elsewhere (fill_lobes); where too
+    few lobes are measured nearby, the given lobes (the initial method's 3.2 fill) stay."""
     spec = np.concatenate([params[1], params[2][:, None]], axis=1)
-    out, _ = row_fill(spec, measured, pixels, shape, min_sources)
+    out, _ = fill_lobes(spec, measured, pixels, shape, cfg)
     return out[:, :3], out[:, 3]
 
 
@@ -413,13 +454,13 @@ class JointDecision:
 
 def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalConfig,
                    current: tuple[np.ndarray, np.ndarray], pixels: np.ndarray, shape: tuple[int, int],
-                   min_sources: int = 1) -> JointDecision:
+                   cfg: PhotonConfig) -> JointDecision:
     """Method I's rules on the joint fit: a lobe is kept when it lowers chi^2 by more than lobe_chi2 (times the
     fit's reduced chi^2 where that is above 1), the data determine it (predicted sd of sigma and rho_s below
     max_rel_sd_sigma of their values) and the point has a usable T_both observation (the lobe itself is seen, as
     the paper requires); misfits are flagged.
 
-    Where no lobe is measured, the point takes the row interpolation of the kept lobes (paper 5.4) unless that
+    Where no lobe is measured, the point takes the fill of the kept lobes (fill_lobes; paper 5.4) unless that
     explains its observations worse than its `current` lobe by more than lobe_chi2, and only rho_d is fitted with
     that lobe and its interreflection held fixed: a lobe seen only in interreflection cannot be told from albedo by
     the point's own observations (the glossy fold: no T_both observation there), but the interpolated lobe
@@ -450,7 +491,7 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     no_lobe = ~kept & (fit.n_obs >= 2) & near_mirror
     source = kept | no_lobe
     spec = np.concatenate([fit.ks, fit.sigma[:, None]], axis=1)
-    interp, filled = row_fill(spec, kept, pixels, shape, min_sources)
+    interp, filled = fill_lobes(spec, kept, pixels, shape, cfg)
     kd_c, chi2_c = diffuse_given_lobe(t, current[0], current[1])
     kd_r, chi2_r = diffuse_given_lobe(t, np.where(filled[:, None], interp[:, :3], current[0]),
                                       np.where(filled, interp[:, 3], current[1]))
@@ -565,7 +606,7 @@ def estimate_photon(
     params = (np.clip(np.nan_to_num(params[0]), 0.0, cfg.rho_d_max), *params[1:])
     spec_ok = np.asarray(states[1]) == ESTIMATED
     if spec_ok.any():
-        params = (params[0], *lobe_prior(params, spec_ok, pixels, shape, cfg.row_min_sources))
+        params = (params[0], *lobe_prior(params, spec_ok, pixels, shape, cfg))
     d_state, s_state, notes = (np.array(x) for x in states)
     base_notes = clipped_notes(obs, images, sensor)
     total_sq = float(np.sum(radiance**2)) or 1.0
@@ -610,7 +651,7 @@ def estimate_photon(
         s_nodes[:, :, quiet] = 0.0
         terms = fit_terms(radiance, usable, sensor, obs, d, e_lamp, cur.incoming.e, s_nodes, nodes)
         fit = joint_fit(terms, local, (usable & (obs.cls == T_BOTH)).any(axis=0))
-        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape, cfg.row_min_sources)
+        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape, cfg)
         cand = (np.clip(dec.params[0], 0.0, cfg.rho_d_max), dec.params[1], dec.params[2])
         trial = None
         for h in (1.0, 0.5, 0.25):

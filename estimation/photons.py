@@ -74,10 +74,13 @@ def column_bins(n_cols: int, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return b0 % bins, (b0 + 1) % bins, t
 
 
-def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area per mesh vertex [V]: a third of the area of every face around it."""
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray, face_share: np.ndarray | None = None) -> np.ndarray:
+    """Area per mesh vertex [V]: a third of the area of every face around it (times the face's uncovered share
+    face_share [F], when given: surface another face lies over is counted once)."""
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if face_share is not None:
+        area = area * face_share
     return np.bincount(faces.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=len(vertices))
 
 
@@ -226,6 +229,7 @@ class Surface:
     areas: np.ndarray           # [N] surface area of each point (a third of its triangles)
     columns: np.ndarray         # [N] image column of each point
     n_cols: int
+    face_areas: np.ndarray      # [F] area of each face that no other face covers
 
     @property
     def eps(self) -> float:
@@ -233,15 +237,21 @@ class Surface:
         return surface_offset(float(np.ptp(self.caster.vertices, axis=0).max())) * 10
 
 
-def photon_surface(mesh: GridMesh, point_vertex: np.ndarray, caster: RayCaster | None = None) -> Surface:
-    """The Surface of a grid mesh whose surface points are the mesh vertices point_vertex [N] (obs order)."""
+def photon_surface(mesh: GridMesh, point_vertex: np.ndarray, caster: RayCaster | None = None,
+                   face_share: np.ndarray | None = None) -> Surface:
+    """The Surface of a grid mesh whose surface points are the mesh vertices point_vertex [N] (obs order);
+    face_share [F]: each face's uncovered share (AreaSamples), for the points' areas."""
     caster = caster or RayCaster(mesh.vertices, mesh.faces)
     vertex_point = np.full(len(mesh.vertices), -1, np.int64)
     vertex_point[point_vertex] = np.arange(len(point_vertex))
     n_cols = mesh.shape[1]
+    tri = mesh.vertices[mesh.faces]
+    face_areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if face_share is not None:
+        face_areas = face_areas * face_share
     return Surface(caster, vertex_point, mesh.normals, mesh.vertices[point_vertex], mesh.normals[point_vertex],
-                   vertex_areas(mesh.vertices, mesh.faces)[point_vertex], mesh.vertex_pixel[point_vertex] % n_cols,
-                   n_cols)
+                   vertex_areas(mesh.vertices, mesh.faces, face_share)[point_vertex],
+                   mesh.vertex_pixel[point_vertex] % n_cols, n_cols, face_areas)
 
 
 @dataclass(frozen=True)
@@ -335,6 +345,11 @@ def trace_photons(
     sigma0 = np.clip(sigma0, 0.02, 1.0)
     eps = surf.eps
     per_bin = max(1, photons_per_lamp // bins)
+    face_pts = surf.vertex_point[surf.caster.faces]
+    corners_ok = (face_pts >= 0).all(axis=1)
+    face_pts = np.where(face_pts >= 0, face_pts, 0)
+    tri = surf.caster.vertices[surf.caster.faces]
+    face_normals = unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     cols: dict[str, list[np.ndarray]] = {k: [] for k in _PATH_FIELDS}
     n_stored, rays = 0, 0
     n_pts = len(surf.points)
@@ -344,27 +359,37 @@ def trace_photons(
             src = lamp_position_at(rig, int(lamp), 2 * np.pi * b / bins)
             to_l = src - surf.points
             d2 = np.einsum("ij,ij->i", to_l, to_l)
-            l_dir = to_l / np.sqrt(d2)[:, None]
-            e0 = float(gains[p]) * np.maximum(np.einsum("ij,ij->i", surf.normals, l_dir), 0.0) / d2
+            e0 = float(gains[p]) * np.maximum(np.einsum("ij,ij->i", surf.normals, to_l / np.sqrt(d2)[:, None]),
+                                              0.0) / d2
             share = open_share[b]
             lit0 = e0 > 0
             typical = float(share[lit0].mean()) if lit0.any() else 0.0
-            q = surf.areas * e0 * (share + floor * max(typical, 1e-3))
+            # q_f: a face's area times its corners' mean unshadowed irradiance and reach (with the floor)
+            reach = np.where(corners_ok[:, None], (e0 * (share + floor * max(typical, 1e-3)))[face_pts], 0.0)
+            q = surf.face_areas * reach.mean(axis=1)
             if not (q.sum() > 0):
                 continue
             q = q / q.sum()
-            v = systematic_sample(q, per_bin, rng)
-            o = surf.points[v] + eps * surf.normals[v]
-            dist = np.sqrt(d2[v])
-            lit = ~surf.caster.occluded(o, l_dir[v], dist - 2 * eps)
-            rays += len(v)
-            v = v[lit]
-            base_v = surf.areas[v] * e0[v] / (per_bin * q[v])
-            pos, nrm, geo, w_in = surf.points[v], surf.normals[v], surf.normals[v], l_dir[v]
-            corners = np.repeat(v[:, None], 3, axis=1).astype(np.int32)
-            bary = np.tile(np.array([1.0, 0.0, 0.0]), (len(v), 1))
-            parent = np.full(len(v), -1, np.int64)
-            base = base_v
+            f = systematic_sample(q, per_bin, rng)
+            u, w = rng.random(len(f)), rng.random(len(f))
+            flip = u + w > 1
+            bary = np.stack([1 - u - w, u, w], axis=1)
+            bary[flip] = np.stack([u[flip] + w[flip] - 1, 1 - u[flip], 1 - w[flip]], axis=1)
+            corners = face_pts[f]
+            pos = np.einsum("mc,mcj->mj", bary, surf.caster.vertices[surf.caster.faces[f]])
+            nrm = unit(interpolate(surf.normals, corners, bary))
+            geo = face_normals[f] * np.where(np.einsum("ij,ij->i", face_normals[f], nrm) < 0, -1.0, 1.0)[:, None]
+            to_l = src - pos
+            dist = np.linalg.norm(to_l, axis=1)
+            w_in = to_l / dist[:, None]
+            e_first = float(gains[p]) * np.maximum(np.einsum("ij,ij->i", nrm, w_in), 0.0) / dist**2
+            keep = (e_first > 0) & (np.einsum("ij,ij->i", geo, w_in) > 0)
+            keep[keep] = ~surf.caster.occluded(pos[keep] + eps * geo[keep], w_in[keep], dist[keep] - 2 * eps)
+            rays += len(f)
+            base = surf.face_areas[f] * e_first / (per_bin * q[f])
+            pos, nrm, geo, w_in, corners, bary, base = (x[keep] for x in (pos, nrm, geo, w_in, corners, bary, base))
+            corners = corners.astype(np.int32)
+            parent = np.full(len(pos), -1, np.int64)
             for level in range(1, max_reflections + 1):
                 if len(pos) == 0:
                     break
@@ -502,10 +527,25 @@ def kernel_weight(d: np.ndarray, radius: float) -> np.ndarray:
     return np.maximum(0.0, 1.0 - (d / radius) ** 2)
 
 
+@dataclass(frozen=True)
+class AreaSamples:
+    """Points spread over the mesh by area that measure the surface inside a kernel disc."""
+
+    position: np.ndarray     # [S, 3]
+    normal: np.ndarray       # [S, 3] interpolated vertex normals
+    area: np.ndarray         # [S] the area each stands for
+    face_share: np.ndarray   # [F] share of each face's samples that no other face covers (1 without samples)
+
+
 def area_samples(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, per_kernel: float, radius: float,
-                 seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points spread over the mesh by area (about per_kernel inside a disc of the kernel radius): positions [S, 3],
-    interpolated normals [S, 3] and the area each stands for [S]. They measure the surface inside a kernel."""
+                 seed: int, caster: RayCaster | None = None) -> AreaSamples:
+    """About per_kernel samples inside a disc of the kernel radius, spread over the mesh by area.
+
+    With caster, a sample another face covers (where the scan crosses the rotation axis a grid quad folds over
+    itself, so two faces lie on the same surface) is dropped: the ray from just off the sample back onto the
+    surface meets another face first. The surface there is then counted once, as the photons that land on it
+    (first hits) see it.
+    """
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     total = float(area.sum())
@@ -518,18 +558,26 @@ def area_samples(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, p
     w = np.stack([1 - u - v, u, v], axis=1)
     pos = np.einsum("sc,scj->sj", w, tri[f])
     nrm = unit(np.einsum("sc,scj->sj", w, normals[faces[f]]))
-    return pos, nrm, np.full(n, total / n)
+    keep = np.ones(n, bool)
+    if caster is not None:
+        ng = unit(np.cross(tri[f, 1] - tri[f, 0], tri[f, 2] - tri[f, 0]))
+        eps = surface_offset(float(np.ptp(vertices, axis=0).max())) * 10
+        hit = caster.first_hit(pos + eps * ng, -ng)
+        keep = ~hit.hit | (hit.prim == f)
+    counts = np.bincount(f, minlength=len(faces))
+    kept = np.bincount(f[keep], minlength=len(faces))
+    share = np.where(counts > 0, kept / np.maximum(counts, 1), 1.0)
+    return AreaSamples(pos[keep], nrm[keep], np.full(int(keep.sum()), total / n), share)
 
 
-def kernel_areas(points: np.ndarray, normals: np.ndarray, samples: tuple[np.ndarray, np.ndarray, np.ndarray],
-                 radius: float, cos_compat: float) -> np.ndarray:
+def kernel_areas(points: np.ndarray, normals: np.ndarray, samples: AreaSamples, radius: float,
+                 cos_compat: float) -> np.ndarray:
     """Kernel-weighted surface area around each point [N]: sum of K(|s - x|) a_s over the compatible area samples
     (normal within acos(cos_compat)); it replaces eq. 13's pi r^2 and is right at folds and borders too."""
-    pos, nrm, w = samples
-    pairs = cKDTree(points).sparse_distance_matrix(cKDTree(pos), radius, output_type="ndarray")
+    pairs = cKDTree(points).sparse_distance_matrix(cKDTree(samples.position), radius, output_type="ndarray")
     i, j, d = pairs["i"], pairs["j"], pairs["v"]
-    ok = np.einsum("ij,ij->i", normals[i], nrm[j]) > cos_compat
-    return np.bincount(i[ok], weights=kernel_weight(d[ok], radius) * w[j[ok]], minlength=len(points))
+    ok = np.einsum("ij,ij->i", normals[i], samples.normal[j]) > cos_compat
+    return np.bincount(i[ok], weights=kernel_weight(d[ok], radius) * samples.area[j[ok]], minlength=len(points))
 
 
 def gather_photons(
@@ -665,7 +713,9 @@ def build_photon_model(
     t0 = time.perf_counter()
     mt = transport if transport is not None else mesh
     pv_t = np.nonzero(np.isfinite(mt.normals).all(axis=1))[0]
-    surf = photon_surface(mt, pv_t)
+    caster = RayCaster(mt.vertices, mt.faces)
+    samples = area_samples(mt.vertices, mt.faces, mt.normals, samples_per_kernel, radius, seed, caster)
+    surf = photon_surface(mt, pv_t, caster, samples.face_share)
     points, normals = mesh.vertices[point_vertex], mesh.normals[point_vertex]
     param_index = nearest_by_pixel(mesh.vertex_pixel[point_vertex], points, mt.vertex_pixel[pv_t], surf.points)
     obs_t = nearest_by_pixel(mt.vertex_pixel[pv_t], surf.points, mesh.vertex_pixel[point_vertex], points)
@@ -685,9 +735,7 @@ def build_photon_model(
     pixels = mesh.vertex_pixel[point_vertex]
     columns = pixels % mesh.shape[1]
     gp, nearest = gather_points(points, normals, pixels, mesh.shape[1], gather_stride, cos_compat)
-    area = (kernel_areas(points[gp], normals[gp],
-                         area_samples(mt.vertices, mt.faces, mt.normals, samples_per_kernel, radius, seed),
-                         radius, cos_compat) if inter else np.zeros(len(gp)))
+    area = kernel_areas(points[gp], normals[gp], samples, radius, cos_compat) if inter else np.zeros(len(gp))
     boost = None
     if gap_cap > 1:
         boost = smooth_over(hemi.gap_boost(gap_cap)[None], surf.points, surf.areas, radius)[0][obs_t]

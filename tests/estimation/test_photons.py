@@ -73,10 +73,12 @@ def block_error(f, values):
 
 
 def test_indirect_term_matches_the_simulator_on_the_scanned_surface(fold):
-    ind, _ = photon_indirect(fold, 800_000)
+    # 3.2 M photons: the total's own noise is then 0.4 % (at 800 000 it is 1.5 %: photon seeds 0-3 gave 1.033 to
+    # 1.057 against this reference, 1.038 on average against a 4x longer one; docs/photon.md)
+    ind, _ = photon_indirect(fold, 3_200_000)
     rms, ratio = block_error(fold, ind)
-    assert abs(ratio - 1) < 0.05          # total indirect light within 5 % (the 384-spp reference: ~1.5 %)
-    assert rms < 0.20                     # 4x4-block RMS within 20 % of the mean (peaked fold, noisy reference)
+    assert abs(ratio - 1) < 0.05          # total indirect light within 5 % (the 384-spp reference: ~1.5 %); 1.019
+    assert rms < 0.20                     # 4x4-block RMS within 20 % of the mean (peaked fold, noisy reference); 0.11
 
 
 def test_indirect_error_falls_with_photon_count(fold):
