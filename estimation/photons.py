@@ -376,7 +376,7 @@ def trace_photons(
             bary = np.stack([1 - u - w, u, w], axis=1)
             bary[flip] = np.stack([u[flip] + w[flip] - 1, 1 - u[flip], 1 - w[flip]], axis=1)
             corners = face_pts[f]
-            pos = np.einsum("mc,mcj->mj", bary, surf.caster.vertices[surf.caster.faces[f]])
+            pos = np.einsum("mc,mcj->mj", bary, tri[f])
             nrm = unit(interpolate(surf.normals, corners, bary))
             geo = face_normals[f] * np.where(np.einsum("ij,ij->i", face_normals[f], nrm) < 0, -1.0, 1.0)[:, None]
             to_l = src - pos

@@ -124,34 +124,35 @@ def test_glossy_fold_scanned_whole_rho_d_is_flat_with_method_three_where_method_
     # columns, half the budget (docs/photon.md)
     estimate_session(s, ["local", "radiosity", "photon"], config(photons=1_600_000, column_bins=32, gap_cap=1.0))
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.9, -1.4, +1.0, +0.3, -0.1 %
-                                           # (photon seeds 1, 2: max 1.75, 1.7 %)
+    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.1, +0.4, -0.4, +1.2, -0.0 %
+                                           # (photon seeds 1, 2: max 1.7, 1.5 %)
     assert ii.min() > 0.06                 # method II counts specular interreflection as albedo; measured +7..+13 %
 
 
 def test_glossy_fold_with_unscanned_surface_method_three_halves_method_two_bias(folds):
     s, _ = folds["vfold-glossy"]
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    # the unscanned half of the faces is approximated by the gap boost (docs/photon.md): not within 2 %
-    assert np.abs(iii).mean() < 0.5 * np.abs(ii).mean()   # measured 2.3 % vs 14.3 %
+    # the unscanned half of the faces is approximated by the gap boost (docs/photon.md): within 2 % for this
+    # photon seed only (worst band 1.9 %; seeds 1, 2: 2.3, 3.5 %; 1.6 M photons: 2.9-7.2 %, the model's bias)
+    assert np.abs(iii).mean() < 0.5 * np.abs(ii).mean()   # measured 1.4 % vs 14.3 %
     assert ii.min() > 0.08                                 # Fig. 21's bias of method II
 
 
 def test_diffuse_fold_methods_two_and_three_agree(folds):
     s, _ = folds["vfold"]
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    assert np.abs(iii - ii).max() < 0.04          # measured 2.5 % (Fig. 20: no difference)
+    assert np.abs(iii - ii).max() < 0.04          # measured 2.2 % (Fig. 20: no difference)
     assert np.abs(iii).max() < 0.05 and fold_bands(s, "local").max() > 0.15
 
 
 def test_duck_image_error_of_method_three_below_one_and_two(duck):
     _, r = duck
     img = {m: r[m]["image_error"]["mean"] for m in ("local", "radiosity", "photon")}
-    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.9 vs 11.7 (II), 12.0 (I)
+    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.6 vs 11.7 (II), 12.0 (I)
     common = table3(r)
     assert common["photon"] == pytest.approx(img["photon"])                # III's own renderer is the common one
-    assert common["photon"] < 0.95 * common["radiosity"]                    # measured 10.9 vs 12.1
-    assert common["radiosity"] < 0.95 * common["local"]                     # measured 12.1 vs 14.1
+    assert common["photon"] < 0.95 * common["radiosity"]                    # measured 10.6 vs 12.2
+    assert common["radiosity"] < 0.95 * common["local"]                     # measured 12.2 vs 14.2
     s = duck[0]
     truth = s.read_truth()[0]
 
@@ -160,8 +161,8 @@ def test_duck_image_error_of_method_three_below_one_and_two(duck):
         ok = (diffuse_state(res.flags) == ESTIMATED) & np.isfinite(truth).all(-1) & ((res.flags & NOTE_MISFIT) == 0)
         return np.median(np.abs(res.params["rho_d"] - truth).mean(-1)[ok] / truth.mean(-1)[ok])
 
-    # parameter errors against truth (reported for all three): III's median rho_d error is method I's (1.95 vs
-    # 1.94 %), II's is lower (0.9 %): docs/photon.md
+    # parameter errors against truth (reported for all three): III's median rho_d error is below method I's (1.7
+    # vs 1.9 %), II's is lower (1.2 %): docs/photon.md
     assert median_rel("photon") < 0.03 and median_rel("radiosity") < median_rel("local")
 
 
@@ -175,14 +176,14 @@ def test_duck_rho_d_of_method_three_has_no_tail_of_lobes_that_took_albedo(duck):
     for r in res.values():
         ok &= diffuse_state(r.flags) == ESTIMATED
     err = np.abs(res["photon"].params["rho_d"] - truth[0]).mean(-1)[ok] / truth[0].mean(-1)[ok]
-    assert err.mean() < 0.03                    # measured 2.65 % on the 3631 points all three estimate (was 3.5 %)
-    assert (err > 0.2).sum() < 0.02 * ok.sum()  # measured 46 points (lobes > 0.35 rad: 54); was 125 (190)
+    assert err.mean() < 0.03                    # measured 2.2 % on the 3631 points all three estimate (was 3.5 %)
+    assert (err > 0.2).sum() < 0.02 * ok.sum()  # measured 8 points; was 125 (46 with 5.4's row interpolation)
 
 
 def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
     _, r = spot
     common = table3(r)
-    assert common["photon"] < 0.8 * min(common["local"], common["radiosity"])   # measured 14.2 vs 21.7 (I), 21.0 (II)
+    assert common["photon"] < 0.8 * min(common["local"], common["radiosity"])   # measured 13.7 vs 21.7 (I), 21.0 (II)
     # Table 3's order II < I: with rho_d fitted together with the lobes method II keeps (radiosity.lobe_rho_d
     # "fit"); eq. 9's albedo at those points gave 22.3
     assert common["radiosity"] < common["local"]
