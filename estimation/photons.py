@@ -35,7 +35,7 @@ from estimation.brdf import COS_EPS, tangent_frame
 from estimation.formfactors import GapTest, through_gap
 from estimation.raycast import RayCaster, surface_offset
 from estimation.rig import RigConfig, lamp_grid_offsets
-from estimation.surface import GridMesh
+from estimation.surface import GridMesh, face_cross
 
 Params = tuple[np.ndarray, np.ndarray, np.ndarray]   # rho_d [N, 3], rho_s [N, 3], sigma [N] per surface point
 
@@ -74,14 +74,9 @@ def column_bins(n_cols: int, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return b0 % bins, (b0 + 1) % bins, t
 
 
-def vertex_areas(vertices: np.ndarray, faces: np.ndarray, face_share: np.ndarray | None = None) -> np.ndarray:
-    """Area per mesh vertex [V]: a third of the area of every face around it (times the face's uncovered share
-    face_share [F], when given: surface another face lies over is counted once)."""
-    tri = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if face_share is not None:
-        area = area * face_share
-    return np.bincount(faces.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=len(vertices))
+def vertex_areas(faces: np.ndarray, face_areas: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Area per mesh vertex [V]: a third of the area face_areas [F] of every face around it."""
+    return np.bincount(faces.reshape(-1), weights=np.repeat(face_areas / 3.0, 3), minlength=n_vertices)
 
 
 # ---------------------------------------------------------------- the BRDF on stored geometry (eq. 1)
@@ -230,6 +225,7 @@ class Surface:
     columns: np.ndarray         # [N] image column of each point
     n_cols: int
     face_areas: np.ndarray      # [F] area of each face that no other face covers
+    face_normals: np.ndarray    # [F, 3] unit geometric normal of each face
 
     @property
     def eps(self) -> float:
@@ -237,21 +233,18 @@ class Surface:
         return surface_offset(float(np.ptp(self.caster.vertices, axis=0).max())) * 10
 
 
-def photon_surface(mesh: GridMesh, point_vertex: np.ndarray, caster: RayCaster | None = None,
-                   face_share: np.ndarray | None = None) -> Surface:
+def photon_surface(mesh: GridMesh, point_vertex: np.ndarray, caster: RayCaster, face_share: np.ndarray
+                   ) -> Surface:
     """The Surface of a grid mesh whose surface points are the mesh vertices point_vertex [N] (obs order);
-    face_share [F]: each face's uncovered share (AreaSamples), for the points' areas."""
-    caster = caster or RayCaster(mesh.vertices, mesh.faces)
+    face_share [F]: each face's share that no other face covers (AreaSamples), for the faces' and points' areas."""
     vertex_point = np.full(len(mesh.vertices), -1, np.int64)
     vertex_point[point_vertex] = np.arange(len(point_vertex))
     n_cols = mesh.shape[1]
-    tri = mesh.vertices[mesh.faces]
-    face_areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if face_share is not None:
-        face_areas = face_areas * face_share
+    cross = face_cross(mesh.vertices, mesh.faces)
+    face_areas = 0.5 * np.linalg.norm(cross, axis=1) * face_share
     return Surface(caster, vertex_point, mesh.normals, mesh.vertices[point_vertex], mesh.normals[point_vertex],
-                   vertex_areas(mesh.vertices, mesh.faces, face_share)[point_vertex],
-                   mesh.vertex_pixel[point_vertex] % n_cols, n_cols, face_areas)
+                   vertex_areas(mesh.faces, face_areas, len(mesh.vertices))[point_vertex],
+                   mesh.vertex_pixel[point_vertex] % n_cols, n_cols, face_areas, unit(cross))
 
 
 @dataclass(frozen=True)
@@ -349,7 +342,6 @@ def trace_photons(
     corners_ok = (face_pts >= 0).all(axis=1)
     face_pts = np.where(face_pts >= 0, face_pts, 0)
     tri = surf.caster.vertices[surf.caster.faces]
-    face_normals = unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     cols: dict[str, list[np.ndarray]] = {k: [] for k in _PATH_FIELDS}
     n_stored, rays = 0, 0
     n_pts = len(surf.points)
@@ -378,7 +370,8 @@ def trace_photons(
             corners = face_pts[f]
             pos = np.einsum("mc,mcj->mj", bary, tri[f])
             nrm = unit(interpolate(surf.normals, corners, bary))
-            geo = face_normals[f] * np.where(np.einsum("ij,ij->i", face_normals[f], nrm) < 0, -1.0, 1.0)[:, None]
+            geo = surf.face_normals[f]
+            geo = geo * np.where(np.einsum("ij,ij->i", geo, nrm) < 0, -1.0, 1.0)[:, None]
             to_l = src - pos
             dist = np.linalg.norm(to_l, axis=1)
             w_in = to_l / dist[:, None]
@@ -538,16 +531,17 @@ class AreaSamples:
 
 
 def area_samples(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, per_kernel: float, radius: float,
-                 seed: int, caster: RayCaster | None = None) -> AreaSamples:
+                 seed: int, caster: RayCaster) -> AreaSamples:
     """About per_kernel samples inside a disc of the kernel radius, spread over the mesh by area.
 
-    With caster, a sample another face covers (where the scan crosses the rotation axis a grid quad folds over
+    A sample another face covers (where the scan crosses the rotation axis a grid quad folds over
     itself, so two faces lie on the same surface) is dropped: the ray from just off the sample back onto the
     surface meets another face first. The surface there is then counted once, as the photons that land on it
     (first hits) see it.
     """
     tri = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    cross = face_cross(vertices, faces)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
     total = float(area.sum())
     n = max(len(faces), int(math.ceil(total * per_kernel / (math.pi * radius**2))))
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
@@ -558,12 +552,10 @@ def area_samples(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, p
     w = np.stack([1 - u - v, u, v], axis=1)
     pos = np.einsum("sc,scj->sj", w, tri[f])
     nrm = unit(np.einsum("sc,scj->sj", w, normals[faces[f]]))
-    keep = np.ones(n, bool)
-    if caster is not None:
-        ng = unit(np.cross(tri[f, 1] - tri[f, 0], tri[f, 2] - tri[f, 0]))
-        eps = surface_offset(float(np.ptp(vertices, axis=0).max())) * 10
-        hit = caster.first_hit(pos + eps * ng, -ng)
-        keep = ~hit.hit | (hit.prim == f)
+    ng = unit(cross[f])
+    eps = surface_offset(float(np.ptp(vertices, axis=0).max())) * 10
+    hit = caster.first_hit(pos + eps * ng, -ng)
+    keep = ~hit.hit | (hit.prim == f)
     counts = np.bincount(f, minlength=len(faces))
     kept = np.bincount(f[keep], minlength=len(faces))
     share = np.where(counts > 0, kept / np.maximum(counts, 1), 1.0)

@@ -63,14 +63,18 @@ def grid_triangles(valid: np.ndarray, r: np.ndarray, depth_jump: float) -> np.nd
     return tris[ok]
 
 
+def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """[F, 3] (b - a) x (c - a) of every triangle (a, b, c): along its normal, twice its area long."""
+    tri = vertices[faces]
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
 def face_the_camera(vertices: np.ndarray, faces: np.ndarray, view: np.ndarray) -> np.ndarray:
     """Re-wind faces whose normal points away from the camera rays that saw them (view [F, 3], summed V).
 
     The grid's winding faces outward where r > 0; beyond the axis (r < 0) it is mirrored.
     """
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    back = np.einsum("ij,ij->i", fn, view) < 0
+    back = np.einsum("ij,ij->i", face_cross(vertices, faces), view) < 0
     out = faces.copy()
     out[back] = faces[back][:, [0, 2, 1]]
     return out
@@ -78,8 +82,7 @@ def face_the_camera(vertices: np.ndarray, faces: np.ndarray, view: np.ndarray) -
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals [V, 3]; NaN for vertices that belong to no face."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn = face_cross(vertices, faces)
     acc = np.zeros_like(vertices)
     for k in range(3):
         np.add.at(acc, faces[:, k], fn)
