@@ -339,9 +339,9 @@ def trace_photons(
     eps = surf.eps
     per_bin = max(1, photons_per_lamp // bins)
     face_pts = surf.vertex_point[surf.caster.faces]
-    corners_ok = (face_pts >= 0).all(axis=1)
-    face_pts = np.where(face_pts >= 0, face_pts, 0)
-    tri = surf.caster.vertices[surf.caster.faces]
+    open_area = np.where((face_pts >= 0).all(axis=1), surf.face_areas, 0.0)   # faces whose corners are points
+    face_pts = np.where(face_pts >= 0, face_pts, 0).astype(np.int32)
+    corner_xyz = [surf.caster.vertices[surf.caster.faces[:, c]] for c in range(3)]
     cols: dict[str, list[np.ndarray]] = {k: [] for k in _PATH_FIELDS}
     n_stored, rays = 0, 0
     n_pts = len(surf.points)
@@ -357,8 +357,8 @@ def trace_photons(
             lit0 = e0 > 0
             typical = float(share[lit0].mean()) if lit0.any() else 0.0
             # q_f: a face's area times its corners' mean unshadowed irradiance and reach (with the floor)
-            reach = np.where(corners_ok[:, None], (e0 * (share + floor * max(typical, 1e-3)))[face_pts], 0.0)
-            q = surf.face_areas * reach.mean(axis=1)
+            g = e0 * (share + floor * max(typical, 1e-3))
+            q = open_area * (g[face_pts[:, 0]] + g[face_pts[:, 1]] + g[face_pts[:, 2]]) / 3.0
             if not (q.sum() > 0):
                 continue
             q = q / q.sum()
@@ -368,20 +368,19 @@ def trace_photons(
             bary = np.stack([1 - u - w, u, w], axis=1)
             bary[flip] = np.stack([u[flip] + w[flip] - 1, 1 - u[flip], 1 - w[flip]], axis=1)
             corners = face_pts[f]
-            pos = np.einsum("mc,mcj->mj", bary, tri[f])
-            nrm = unit(interpolate(surf.normals, corners, bary))
+            pos = sum(bary[:, c, None] * corner_xyz[c][f] for c in range(3))
+            nrm = unit(sum(bary[:, c, None] * surf.normals[corners[:, c]] for c in range(3)))
             geo = surf.face_normals[f]
             geo = geo * np.where(np.einsum("ij,ij->i", geo, nrm) < 0, -1.0, 1.0)[:, None]
             to_l = src - pos
-            dist = np.linalg.norm(to_l, axis=1)
+            dist = np.sqrt(np.einsum("ij,ij->i", to_l, to_l))
             w_in = to_l / dist[:, None]
             e_first = float(gains[p]) * np.maximum(np.einsum("ij,ij->i", nrm, w_in), 0.0) / dist**2
-            keep = (e_first > 0) & (np.einsum("ij,ij->i", geo, w_in) > 0)
-            keep[keep] = ~surf.caster.occluded(pos[keep] + eps * geo[keep], w_in[keep], dist[keep] - 2 * eps)
+            k = np.nonzero((e_first > 0) & (np.einsum("ij,ij->i", geo, w_in) > 0))[0]
+            k = k[~surf.caster.occluded(pos[k] + eps * geo[k], w_in[k], dist[k] - 2 * eps)]
             rays += len(f)
-            base = surf.face_areas[f] * e_first / (per_bin * q[f])
-            pos, nrm, geo, w_in, corners, bary, base = (x[keep] for x in (pos, nrm, geo, w_in, corners, bary, base))
-            corners = corners.astype(np.int32)
+            base = surf.face_areas[f[k]] * e_first[k] / (per_bin * q[f[k]])
+            pos, nrm, geo, w_in, corners, bary = (x[k] for x in (pos, nrm, geo, w_in, corners, bary))
             parent = np.full(len(pos), -1, np.int64)
             for level in range(1, max_reflections + 1):
                 if len(pos) == 0:
