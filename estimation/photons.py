@@ -323,10 +323,11 @@ def trace_photons(
     """Photons of every lamp (split over its bin angles), from their first hit on, with up to max_reflections.
 
     The first hit is sampled on the surface rather than by an emission ray: the photon that lamp p at bin angle b
-    delivers to point v (probability q_v) carries Y cos(theta_d)/D^2 * a_v / (n q_v) if v sees the lamp (one
-    shadow ray), which is the light-tracing estimate of the same flux. q_v is proportional to the unshadowed
+    delivers to a uniform point y of face f (probability q_f) carries Y cos(theta_d)/D^2 * A_f / (n q_f) if y sees
+    the lamp (one shadow ray), which is the light-tracing estimate of the same flux; y's normal is interpolated
+    from the corners, as the simulator shades. q_f is A_f times the mean over its corners of the unshadowed
     irradiance times (open_share[b, v] + floor * mean), so photons start where their reflection can reach a
-    pixel that gathers them; the floor keeps every lit point reachable (no bias). lamps [P] rig indices,
+    pixel that gathers them; the floor keeps every lit face reachable (no bias). lamps [P] rig indices,
     gains [P] their Y*gain; proposal: per-point parameters that shape the bounce directions (the initial
     estimate). Deterministic in seed: each (lamp, bin) draws from its own stream.
     """
