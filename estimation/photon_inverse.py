@@ -205,7 +205,7 @@ def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, s
     of theirs (grid distance, wrapping in phi), channel by channel; values [N, K], source [N] bool -> values,
     filled [N]. Robust where 5.4's interpolation copies the two nearest single estimates: a window with fewer
     than min_sources sources is left as it is."""
-    n_rows, n_cols = shape
+    n_cols = shape[1]
     out = np.array(values, np.float64)
     filled = np.zeros(len(values), bool)
     r_of, c_of = pixels // n_cols, pixels % n_cols

@@ -305,6 +305,14 @@ def smooth_over(values: np.ndarray, points: np.ndarray, areas: np.ndarray, radiu
     return (m @ values.T).T / np.where(norm > 0, norm, 1.0)
 
 
+def uniform_barycentric(n: int, rng: np.random.Generator) -> np.ndarray:
+    """[n, 3] barycentric coordinates of points uniform on a triangle (the square folded onto it)."""
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    return np.stack([1 - u - v, u, v], axis=1)
+
+
 def systematic_sample(prob: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """n indices drawn from the distribution prob [N] (sums to 1) by systematic (stratified) sampling."""
     cdf = np.cumsum(prob)
@@ -364,10 +372,7 @@ def trace_photons(
                 continue
             q = q / q.sum()
             f = systematic_sample(q, per_bin, rng)
-            u, w = rng.random(len(f)), rng.random(len(f))
-            flip = u + w > 1
-            bary = np.stack([1 - u - w, u, w], axis=1)
-            bary[flip] = np.stack([u[flip] + w[flip] - 1, 1 - u[flip], 1 - w[flip]], axis=1)
+            bary = uniform_barycentric(len(f), rng)
             corners = face_pts[f]
             pos = sum(bary[:, c, None] * corner_xyz[c][f] for c in range(3))
             nrm = unit(sum(bary[:, c, None] * surf.normals[corners[:, c]] for c in range(3)))
@@ -546,10 +551,7 @@ def area_samples(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, p
     n = max(len(faces), int(math.ceil(total * per_kernel / (math.pi * radius**2))))
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
     f = systematic_sample(area / total, n, rng)
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
-    w = np.stack([1 - u - v, u, v], axis=1)
+    w = uniform_barycentric(n, rng)
     pos = np.einsum("sc,scj->sj", w, tri[f])
     nrm = unit(np.einsum("sc,scj->sj", w, normals[faces[f]]))
     ng = unit(cross[f])
