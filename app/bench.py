@@ -130,12 +130,13 @@ def simulated_bench_session(out: Path, rig: RigConfig, scene: str, n_lamps: int,
 
 def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps: int = 12, repeat: int = 3,
                    methods: tuple[str, ...] | None = None, spp: int = 16, bounces: int = 3,
-                   rays: tuple[int, ...] = (), photons: tuple[int, ...] = ()) -> dict:
+                   rays: tuple[int, ...] = (), photons: tuple[int | tuple[int, int | None], ...] = ()) -> dict:
     """Per-stage seconds (medians of `repeat`) and errors of each available method on a simulated session.
 
     Method II's form-factor cache is off, so every run pays for its rays. rays: also run method II alone at
     each of these rays_per_patch (error against run time, `radiosity_rays` in the result). photons: also run
-    method III at each of these photon counts per lamp, from method II (`photon_counts` in the result).
+    method III at each of these photon counts per lamp, from method II (`photon_counts` in the result); a
+    (count, bins) pair also sets column_bins (key "count:bins"; bins None: the config's).
     """
     import dataclasses
 
@@ -153,15 +154,20 @@ def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps
         sweep = {k: [estimate_session(session, ["radiosity"], dataclasses.replace(
             cfg, radiosity=dataclasses.replace(cfg.radiosity, rays_per_patch=k)))["radiosity"] for _ in range(repeat)]
             for k in rays}
-        photon_runs = {k: [estimate_session(session, ["radiosity", "photon"], dataclasses.replace(
-            cfg, photon=dataclasses.replace(cfg.photon, photons=k)))["photon"] for _ in range(repeat)]
-            for k in photons}
+        photon_runs = {}
+        for item in photons:
+            count, bins = item if isinstance(item, tuple) else (item, None)
+            ph = dataclasses.replace(cfg.photon, photons=count, column_bins=cfg.photon.column_bins
+                                     if bins is None else bins)
+            key = str(count) if bins is None else f"{count}:{bins}"
+            photon_runs[key] = [estimate_session(session, ["radiosity", "photon"], dataclasses.replace(
+                cfg, photon=ph))["photon"] for _ in range(repeat)]
     out = {"scene": scene, "size": f"{size}x{size}", "lamps": runs[0][methods[0]]["lamps"], "repeat": repeat,
            "simulate_s": round(sim_s, 2), "methods": {}}
     if sweep:
         out["radiosity_rays"] = {str(k): ray_sweep_entry(reps) for k, reps in sweep.items()}
     if photon_runs:
-        out["photon_counts"] = {str(k): photon_sweep_entry(reps) for k, reps in photon_runs.items()}
+        out["photon_counts"] = {k: photon_sweep_entry(reps) for k, reps in photon_runs.items()}
     table = (runs[0].get("photon") or {}).get("table3")
     if table:
         out["table3_photon_rendered"] = table["methods"]
@@ -223,7 +229,9 @@ def format_estimate(result: dict) -> str:
                      f"{100 * r['image_relative_rmse']:.2f}%")
     for k, r in result.get("photon_counts", {}).items():
         rho = "" if r["rho_d_mean_rel"] is None else f"rho_d error {100 * r['rho_d_mean_rel']:.2f}%, "
-        lines.append(f"  photon at {int(k):,} photons/lamp: {r['photon_s']:.2f} s (trace {r['trace_s']:.2f} s, "
+        count, _, bins = k.partition(":")
+        at = f"{int(count):,} photons/lamp" + (f", {bins} lamp-angle bins" if bins else "")
+        lines.append(f"  photon at {at}: {r['photon_s']:.2f} s (trace {r['trace_s']:.2f} s, "
                      f"{r['iterations']} iterations); {rho}image mean {r['image_mean']:.2f}, rel RMSE "
                      f"{100 * r['image_relative_rmse']:.2f}%")
     return "\n".join(lines)

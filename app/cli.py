@@ -94,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rays", default="", help="with --estimate: also run method II at these rays per patch "
                    "(e.g. 16,64,256): error against run time")
     p.add_argument("--photons", default="", help="with --estimate: also run method III at these photon counts "
-                   "per lamp, e.g. 100000,400000,1600000 (error against run time)")
+                   "per lamp, e.g. 100000,400000,1600000 (error against run time); COUNT:BINS also sets the lamp-angle "
+                   "bins of that run, e.g. 1600000:32")
     p.add_argument("--sweep", metavar="SESSION_OR_SCENE", help="sweep every method's quality knob on a recorded "
                    "session (left untouched) or a simulated scene: wall time and errors per setting")
     p.add_argument("--plot", help="with --sweep: the error-against-run-time plot (PNG)")
@@ -245,6 +246,20 @@ def parse_counts(text: str, option: str) -> tuple[int, ...]:
     return counts
 
 
+def parse_photon_settings(text: str) -> tuple[tuple[int, int | None], ...]:
+    """'400000,1600000:32' -> ((400000, None), (1600000, 32)): photons per lamp, optionally ':' lamp-angle bins
+    (None: the config's); a bad value is a one-line error."""
+    out = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        count, _, bins = item.partition(":")
+        (k,) = parse_counts(count, "--photons") or (0,)
+        b = parse_counts(bins, "--photons bins")[0] if bins else None
+        if k < 1:
+            raise ValueError(f"--photons: {item!r} has no photon count")
+        out.append((k, b))
+    return tuple(out)
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
     every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
@@ -254,7 +269,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
         ("plan", a.plan, lambda: bench.bench_plan(rig_for(None), repeat=a.repeat), bench.format_plan),
         ("estimate", a.estimate, lambda: bench.bench_estimate(rig_for(None), scene=a.scene, size=a.size,
                                                               repeat=a.repeat, rays=parse_counts(a.rays, "--rays"),
-                                                              photons=parse_counts(a.photons, "--photons")),
+                                                              photons=parse_photon_settings(a.photons)),
          bench.format_estimate),
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),

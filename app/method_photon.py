@@ -25,6 +25,7 @@ from estimation.photon_inverse import (
     predict,
     render_incoming,
     specular_in,
+    starting_params,
 )
 from estimation.photons import PhotonModel, build_photon_model
 from estimation.rerender import render_direct
@@ -52,10 +53,14 @@ def point_states(prep: Prepared, flags: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def transport_mesh(prep: Prepared, cfg: PhotonConfig) -> GridMesh:
-    """The surface the photons travel on: the range grid with photon.depth_jump (0: the rig's mesh)."""
-    if cfg.depth_jump == 0 or cfg.depth_jump == prep.session.rig.depth_jump:
+    """The surface the photons travel on: the range grid with photon.depth_jump (0: the rig's mesh), bridged
+    where the surface runs on straight across a larger step (straight_jump, straight_turn_deg; 0: not)."""
+    rig = prep.session.rig
+    straight = (cfg.straight_jump, cfg.straight_turn_deg) if cfg.straight_turn_deg > 0 else None
+    if straight is None and (cfg.depth_jump == 0 or cfg.depth_jump == rig.depth_jump):
         return prep.mesh
-    return range_to_mesh(prep.session.read_range(), prep.session.rig, depth_jump=cfg.depth_jump)
+    return range_to_mesh(prep.session.read_range(), rig, depth_jump=cfg.depth_jump or rig.depth_jump,
+                         straight=straight)
 
 
 def photon_model(prep: Prepared, cfg: PhotonConfig, proposal: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -103,7 +108,9 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
         init = run_method(init_name)
         wall["initial"] = time.perf_counter() - t_start
     t_start = time.perf_counter()
-    params0 = at_points(prep, init.maps)
+    states = point_states(prep, init.flags)
+    params0 = starting_params(at_points(prep, init.maps), states[1] == ESTIMATED, prep.obs.pixels,
+                              prep.surface.shape, cfg)
     extra = {"variant": cfg.variant, "photons_per_lamp": cfg.photons}
     if prep.obs.shadows_skipped:
         return skipped_output(init, init_name, "the surface has no concave vertex, so no point sees another: no "
@@ -116,7 +123,7 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
                               "of the surface: no interreflection, the result is the initial method's", wall, extra)
     t0 = time.perf_counter()
     res = estimate_photon(prep.obs, prep.images, prep.session.rig.sensor, model, params0,
-                          point_states(prep, init.flags), cfg, local, prep.surface.shape, started=t_start, say=say)
+                          states, cfg, local, prep.surface.shape, started=t_start, say=say)
     wall["photon_iterations"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     maps, flags = fill_and_flag(prep, res.rho_d, res.rho_s, res.sigma, res.diffuse_state, res.specular_state,

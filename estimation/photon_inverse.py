@@ -44,7 +44,15 @@ from estimation.local import (
     usable_observations,
 )
 from estimation.observe import T_BOTH, T_DIFF, Observations
-from estimation.photons import Params, PhotonModel, indirect_irradiance, lobe, model_powers, specular_gather
+from estimation.photons import (
+    Params,
+    PhotonModel,
+    indirect_irradiance,
+    lobe,
+    model_powers,
+    restrict_gather,
+    specular_gather,
+)
 from estimation.rig import SensorConfig
 from estimation.states import (
     ESTIMATED,
@@ -78,6 +86,8 @@ class PhotonConfig:
     open_rays: int = 16               # rays per point that find where interreflection can happen
     area_samples: int = 100           # surface samples per kernel disc that measure the kernel's area
     depth_jump: float = 0.0           # range step (m) up to which the photons' surface bridges neighbours; 0: rig's
+    straight_jump: float = 0.1        # photons' surface: range steps up to this (m) are bridged where the surface
+    straight_turn_deg: float = 5.0    # runs on straight (within this angle) across them; 0 = never
     gather_stride: int = 1            # gather at every n-th row and column (0: n_cols // 128, at least 1)
     gap_cap: float = 3.0              # incoming light from directions through gaps in the scan: at most this boost
     seed: int = 0
@@ -106,6 +116,8 @@ class PhotonConfig:
             (self.area_samples >= 4, "area_samples", "an integer >= 4"),
             (self.gather_stride >= 0, "gather_stride", "an integer >= 0 (0: automatic)"),
             (self.depth_jump >= 0, "depth_jump", ">= 0 (0: the rig's mesh.depth_jump)"),
+            (self.straight_jump > 0, "straight_jump", "> 0 (metres)"),
+            (0 <= self.straight_turn_deg < 90, "straight_turn_deg", "in [0, 90) degrees (0: off)"),
             (self.gap_cap >= 1, "gap_cap", ">= 1 (1: no gap correction)"),
             (self.max_iterations >= 1, "max_iterations", "an integer >= 1"),
             (self.sigma_step > 0, "sigma_step", "> 0"),
@@ -242,6 +254,18 @@ def lobe_prior(params: Params, measured: np.ndarray, pixels: np.ndarray, shape: 
     return out[:, :3], out[:, 3]
 
 
+def starting_params(initial: Params, spec_ok: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
+                    cfg: PhotonConfig) -> Params:
+    """Both solvers' start: the initial method's rho_d (finite, clipped to rho_d_max) and lobe_prior's lobes from
+    the lobes it measured (spec_ok [N]); also the photons' bounce proposal, so that it has a lobe wherever the
+    solvers will."""
+    params = tuple(np.array(p, np.float64) for p in initial)
+    params = (np.clip(np.nan_to_num(params[0]), 0.0, cfg.rho_d_max), *params[1:])
+    if spec_ok.any():
+        params = (params[0], *lobe_prior(params, spec_ok, pixels, shape, cfg))
+    return params
+
+
 # ---------------------------------------------------------------- the paper's iteration (Fig. 19)
 
 
@@ -332,9 +356,11 @@ def fit_terms(radiance: np.ndarray, usable: np.ndarray, sensor: SensorConfig, ob
                     np.where(obs.cos_v > 1e-6, obs.cos_v, np.inf)[None, :, None], usable, s_nodes, nodes)
 
 
-def specular_basis(t: FitTerms, sigma: np.ndarray) -> np.ndarray:
-    """G [P, N, 3] = (e lobe(theta_r, sigma) + S(sigma)) / cos(theta_v) on usable observations (rho_s's basis)."""
-    g = (t.spec_direct * lobe(t.theta_r, sigma[None]))[..., None] + interpolate_s(t.s_nodes, t.nodes, sigma)
+def specular_basis(t: FitTerms, sigma: np.ndarray, s_ind: np.ndarray | None = None) -> np.ndarray:
+    """G [P, N, 3] = (e lobe(theta_r, sigma) + S(sigma)) / cos(theta_v) on usable observations (rho_s's basis);
+    S interpolated between the nodes unless given (s_ind, gathered at sigma itself)."""
+    s_ind = interpolate_s(t.s_nodes, t.nodes, sigma) if s_ind is None else s_ind
+    g = (t.spec_direct * lobe(t.theta_r, sigma[None]))[..., None] + s_ind
     return np.where(t.usable[..., None], g / t.cv, 0.0)
 
 
@@ -433,9 +459,11 @@ def joint_fit(t: FitTerms, local: LocalConfig, lobe_points: np.ndarray) -> Joint
     return JointFit(kd, ks, sigma, kd0, chi2, chi2_0, t.usable.sum(axis=0))
 
 
-def diffuse_given_lobe(t: FitTerms, rho_s: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """rho_d/pi [N, 3] (>= 0) minimising the weighted eq. 14 with the lobe (rho_s, sigma) fixed, and that chi^2."""
-    g = specular_basis(t, sigma)
+def diffuse_given_lobe(t: FitTerms, rho_s: np.ndarray, sigma: np.ndarray, s_ind: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """rho_d/pi [N, 3] (>= 0) minimising the weighted eq. 14 with the lobe (rho_s, sigma) fixed, and that chi^2;
+    s_ind [P, N, 3]: S gathered at that sigma."""
+    g = specular_basis(t, sigma, s_ind)
     kd = np.maximum(np.sum(t.w * t.a * (t.y - rho_s[None] * g), axis=0), 0.0) / np.where(t.a11 > 0, t.a11, 1.0)
     r = t.y - kd[None] * t.a - rho_s[None] * g
     return kd, np.sum(t.w * r * r, axis=(0, 2))
@@ -454,7 +482,7 @@ class JointDecision:
 
 def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalConfig,
                    current: tuple[np.ndarray, np.ndarray], pixels: np.ndarray, shape: tuple[int, int],
-                   cfg: PhotonConfig) -> JointDecision:
+                   cfg: PhotonConfig, s_of: Callable[[np.ndarray], np.ndarray]) -> JointDecision:
     """Method I's rules on the joint fit: a lobe is kept when it lowers chi^2 by more than lobe_chi2 (times the
     fit's reduced chi^2 where that is above 1), the data determine it (predicted sd of sigma and rho_s below
     max_rel_sd_sigma of their values) and the point has a usable T_both observation (the lobe itself is seen, as
@@ -464,7 +492,8 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     explains its observations worse than its `current` lobe by more than lobe_chi2, and only rho_d is fitted with
     that lobe and its interreflection held fixed: a lobe seen only in interreflection cannot be told from albedo by
     the point's own observations (the glossy fold: no T_both observation there), but the interpolated lobe
-    predicts its glint.
+    predicts its glint. Those fits with a fixed lobe take S gathered at the lobe's own sigma (s_of), not the
+    nodes' interpolation (linear in log sigma, it was off by 1-2 % of rho_d at the glossy fold).
     A near-mirror observation without a detected lobe means rho_s = 0 (method I's rule).
     """
     usable = t.usable
@@ -492,9 +521,9 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     source = kept | no_lobe
     spec = np.concatenate([fit.ks, fit.sigma[:, None]], axis=1)
     interp, filled = fill_lobes(spec, kept, pixels, shape, cfg)
-    kd_c, chi2_c = diffuse_given_lobe(t, current[0], current[1])
-    kd_r, chi2_r = diffuse_given_lobe(t, np.where(filled[:, None], interp[:, :3], current[0]),
-                                      np.where(filled, interp[:, 3], current[1]))
+    kd_c, chi2_c = diffuse_given_lobe(t, current[0], current[1], s_of(current[1]))
+    sg_f = np.where(filled, interp[:, 3], current[1])
+    kd_r, chi2_r = diffuse_given_lobe(t, np.where(filled[:, None], interp[:, :3], current[0]), sg_f, s_of(sg_f))
     use_row = filled & (chi2_r < chi2_c + local.lobe_chi2)
     rs_p = np.where(use_row[:, None], interp[:, :3], current[0])
     sg_p = np.where(use_row, interp[:, 3], current[1])
@@ -573,6 +602,13 @@ def render_and_score(model: PhotonModel, obs: Observations, radiance: np.ndarray
     return Rendered(params, inc, s_now, r2.sum(axis=(0, 2)), (w * r2).sum(axis=(0, 2)))
 
 
+def gathered_s(model: PhotonModel, cur: Rendered, quiet: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """S(sigma) [P, N, 3] gathered at per-point sigma under the current render (its own S where sigma is its
+    sigma), 0 at the quiet points (as the sigma nodes)."""
+    s_x = cur.s_now if np.array_equal(sigma, cur.params[2]) else specular_in(model, cur.incoming, sigma)
+    return np.where(quiet[None, :, None], 0.0, s_x)
+
+
 def blend(a: Params, b: Params, h: float) -> Params:
     """a + h (b - a), parameter by parameter (h = 1: b)."""
     return tuple(x + h * (y - x) for x, y in zip(a, b, strict=True))
@@ -602,11 +638,7 @@ def estimate_photon(
     d, e_lamp = direct_terms(obs)
     n = radiance.shape[1]
     pixels = obs.pixels
-    params = tuple(np.array(p, np.float64) for p in initial)
-    params = (np.clip(np.nan_to_num(params[0]), 0.0, cfg.rho_d_max), *params[1:])
-    spec_ok = np.asarray(states[1]) == ESTIMATED
-    if spec_ok.any():
-        params = (params[0], *lobe_prior(params, spec_ok, pixels, shape, cfg))
+    params = starting_params(initial, np.asarray(states[1]) == ESTIMATED, pixels, shape, cfg)
     d_state, s_state, notes = (np.array(x) for x in states)
     base_notes = clipped_notes(obs, images, sensor)
     total_sq = float(np.sum(radiance**2)) or 1.0
@@ -633,6 +665,11 @@ def estimate_photon(
         say(f"photon {cfg.variant} iteration {k}: relative error {iterations[-1]['error']:.5f}")
 
     record(0, cur)
+    # the joint fit's sigma search needs S(sigma) at the nodes only where a lobe can be measured (a usable T_both
+    # observation); the fixed-lobe fits elsewhere gather S at their own sigma (gathered_s)
+    lobe_points = (usable & (obs.cls == T_BOTH)).any(axis=0)
+    nodes = sigma_nodes(local)
+    node_gather = restrict_gather(model.gather, lobe_points) if cfg.variant == "joint" else model.gather
     n_iter = cfg.max_iterations if cfg.variant == "paper" else cfg.joint_iterations
     for k in range(1, n_iter + 1):
         p = cur.params
@@ -644,15 +681,19 @@ def estimate_photon(
             cur = score((rho_d, rho_s, sigma))
             record(k, cur)
             continue
-        nodes = sigma_nodes(local)
-        s_nodes = np.stack([specular_in(model, cur.incoming, np.full(n, sg)) for sg in nodes]).astype(np.float32)
+        s_nodes = np.stack([specular_gather(node_gather, cur.incoming.powers, np.full(n, sg))
+                            for sg in nodes]).astype(np.float32)
         # where interreflection is a negligible part of the light, its photon noise would only add a free basis
         quiet = indirect_share(d, cur.incoming.e, usable) < cfg.min_indirect_share
         s_nodes[:, :, quiet] = 0.0
         terms = fit_terms(radiance, usable, sensor, obs, d, e_lamp, cur.incoming.e, s_nodes, nodes)
-        fit = joint_fit(terms, local, (usable & (obs.cls == T_BOTH)).any(axis=0))
-        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape, cfg)
-        cand = (np.clip(dec.params[0], 0.0, cfg.rho_d_max), dec.params[1], dec.params[2])
+        fit = joint_fit(terms, local, lobe_points)
+        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape, cfg,
+                             partial(gathered_s, model, cur, quiet))
+        # a point no usable observation constrains keeps its albedo (as in the paper variant's step (a)): it still
+        # reflects light onto the others, and the transport surface the scan missed takes its neighbours' values
+        observed = (fit.n_obs > 0)[:, None]
+        cand = (np.where(observed, np.clip(dec.params[0], 0.0, cfg.rho_d_max), p[0]), dec.params[1], dec.params[2])
         trial = None
         for h in (1.0, 0.5, 0.25):
             trial = score(blend(p, cand, h))

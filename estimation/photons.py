@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -643,6 +643,21 @@ def gather_photons(
                   np.asarray(nearest), len(points), n_lamps, radius)
 
 
+def restrict_gather(gather: Gather, points: np.ndarray) -> Gather:
+    """The gather with only the rows of the gather points that the surface points `points` [N] bool take their
+    light from (the other rows empty): a cheaper product where only those points need the values."""
+    keep = np.zeros(gather.n_gather, bool)
+    keep[gather.nearest[points]] = True
+    k = gather.kernel
+    per_row = np.diff(k.indptr)
+    rows = np.tile(keep, gather.n_lamps)
+    entry = np.repeat(rows, per_row)
+    indptr = np.concatenate([[0], np.cumsum(per_row * rows)])
+    kernel = sp.csr_matrix((k.data[entry], k.indices[entry], indptr), shape=k.shape)
+    return replace(gather, kernel=kernel, row_point=gather.row_point[entry], lobe_weight=gather.lobe_weight[entry],
+                   half_theta2=gather.half_theta2[entry])
+
+
 def indirect_irradiance(gather: Gather, powers: np.ndarray) -> np.ndarray:
     """E [P, N, 3]: the indirect irradiance of every observation, the kernel estimate of eq. 13's I_x."""
     return gather.apply(gather.kernel, powers)
@@ -684,7 +699,7 @@ class PhotonModel:
     bins: int
     interreflection: bool      # False: no point sees another (the model is empty, indirect light is 0)
     seconds: dict[str, float]
-    param_index: np.ndarray    # [T] surface point whose parameters each transport-mesh point takes
+    param_weights: sp.csr_matrix  # [T, N] the surface points' parameters each transport-mesh point takes
 
 
 def build_photon_model(
@@ -711,8 +726,10 @@ def build_photon_model(
     samples = area_samples(mt.vertices, mt.faces, mt.normals, samples_per_kernel, radius, seed, caster)
     surf = photon_surface(mt, pv_t, caster, samples.face_share)
     points, normals = mesh.vertices[point_vertex], mesh.normals[point_vertex]
-    param_index = nearest_by_pixel(mesh.vertex_pixel[point_vertex], points, mt.vertex_pixel[pv_t], surf.points)
-    obs_t = nearest_by_pixel(mt.vertex_pixel[pv_t], surf.points, mesh.vertex_pixel[point_vertex], points)
+    param_weights = transport_weights(mesh.vertex_pixel[point_vertex], points, normals, mt.vertex_pixel[pv_t],
+                                      surf.points, surf.normals)
+    to_points = transport_weights(mt.vertex_pixel[pv_t], surf.points, surf.normals,
+                                  mesh.vertex_pixel[point_vertex], points, normals)
     hemi = hemisphere(surf, bins, open_rays, seed, gap_test if gap_cap > 1 else None)
     share = smooth_over(hemi.open_share, surf.points, surf.areas, radius)
     sec["photon_open"] = time.perf_counter() - t0
@@ -720,7 +737,7 @@ def build_photon_model(
     inter = bool(share.max() > 0) if share.size else False
     t0 = time.perf_counter()
     if inter:
-        paths = trace_photons(surf, rig, lamps, gains, tuple(x[param_index] for x in proposal), photons, bins,
+        paths = trace_photons(surf, rig, lamps, gains, on_transport(param_weights, proposal), photons, bins,
                               max_reflections, seed, share)
     else:
         paths = _assemble({k: [] for k in _PATH_FIELDS}, 0, 0, len(pv_t))
@@ -732,24 +749,44 @@ def build_photon_model(
     area = kernel_areas(points[gp], normals[gp], samples, radius, cos_compat) if inter else np.zeros(len(gp))
     boost = None
     if gap_cap > 1:
-        boost = smooth_over(hemi.gap_boost(gap_cap)[None], surf.points, surf.areas, radius)[0][obs_t]
+        boost = to_points @ smooth_over(hemi.gap_boost(gap_cap)[None], surf.points, surf.areas, radius)[0]
     gather = gather_photons(paths, points, normals, view, columns, area, p, mesh.shape[1], bins, radius, cos_compat,
                             gp, nearest, boost)
     sec["photon_gather"] = time.perf_counter() - t0
-    return PhotonModel(paths, gather, bins, inter, sec, param_index)
+    return PhotonModel(paths, gather, bins, inter, sec, param_weights)
 
 
-def nearest_by_pixel(src_pixels: np.ndarray, src_points: np.ndarray, dst_pixels: np.ndarray,
-                     dst_points: np.ndarray) -> np.ndarray:
-    """[M] index into src of each dst point: the one at the same pixel, else the nearest in space."""
+def transport_weights(src_pixels: np.ndarray, src_points: np.ndarray, src_normals: np.ndarray,
+                      dst_pixels: np.ndarray, dst_points: np.ndarray, dst_normals: np.ndarray,
+                      cos_min: float = 0.9, average: int = 16, k: int = 256) -> sp.csr_matrix:
+    """[M, S] rows summing to 1: each dst point takes the src point at its pixel, else the mean of the `average`
+    nearest src points (of the k nearest) whose normals are within acos(cos_min) of its own (the same face, not the
+    one across an edge), else the nearest. A dst point no src point sees (a steep face the scan samples sparsely)
+    so takes the surface around it, and no single point gets the leverage of a large unseen area."""
     lookup = dict(zip(src_pixels.tolist(), range(len(src_pixels)), strict=True))
-    out = np.array([lookup.get(int(px), -1) for px in dst_pixels], np.int64)
-    miss = out < 0
-    if miss.any() and len(src_points):
-        out[miss] = cKDTree(src_points).query(dst_points[miss])[1]
-    return out
+    same = np.array([lookup.get(int(px), -1) for px in dst_pixels], np.int64)
+    hit = np.nonzero(same >= 0)[0]
+    rows, cols, vals = [hit], [same[hit]], [np.ones(len(hit))]
+    miss = np.nonzero(same < 0)[0]
+    if miss.size and len(src_points):
+        k = min(k, len(src_points))
+        idx = cKDTree(src_points).query(dst_points[miss], k=k)[1].reshape(len(miss), k)
+        face = np.einsum("mkc,mc->mk", src_normals[idx], dst_normals[miss]) >= cos_min
+        face[~face.any(axis=1), 0] = True
+        take = face & (np.cumsum(face, axis=1) <= average)
+        r, c = np.nonzero(take)
+        rows.append(miss[r])
+        cols.append(idx[r, c])
+        vals.append(1.0 / take.sum(axis=1)[r])
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(len(dst_pixels), len(src_points)))
+
+
+def on_transport(weights: sp.csr_matrix, params: Params) -> Params:
+    """Per-surface-point params mapped onto the transport mesh's points."""
+    return tuple(np.asarray(weights @ np.asarray(x, np.float64)) for x in params)
 
 
 def model_powers(model: PhotonModel, params: Params) -> np.ndarray:
     """Photon powers [M, 3] for per-surface-point params (mapped onto the transport mesh's points)."""
-    return photon_powers(model.paths, tuple(np.asarray(x)[model.param_index] for x in params))
+    return photon_powers(model.paths, on_transport(model.param_weights, params))

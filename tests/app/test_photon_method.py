@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from app.cli import main
+from app.method_photon import photon_model
 from app.pipeline import EstimationConfig, estimate_session, load_estimation_config
+from app.prepared import at_points, prepare
 from app.session import Session
 from app.simulate import SimOptions, simulate_session, simulated_capture
-from estimation.local import LocalConfig
-from estimation.photon_inverse import PhotonConfig, PhotonConfigError, photon_config_from_dict
+from estimation.local import LocalConfig, usable_observations
+from estimation.photon_inverse import PhotonConfig, PhotonConfigError, estimate_photon, photon_config_from_dict
 from estimation.rig import RigConfig
 from estimation.states import ESTIMATED, NOTE_DIVERGED, NOTE_MISFIT, diffuse_state
 from estimation.surface import range_to_mesh
@@ -45,9 +47,12 @@ def sessions(tmp_path_factory):
 def folds(sessions):
     """Both setups of the paper's object E at 96x96 under 5 lamps, estimated with I, II and III."""
     out = {}
-    for scene in ("vfold-glossy", "vfold"):
+    # the glossy fold's 2 % needs 1.6 M photons per lamp and 32 lamp-angle bins (docs/photon.md: at 400 000 the
+    # photon noise alone moves a band by up to 2.7 %; at 16 bins the bins' interpolation error is ~1 % of the
+    # indirect light at the fold-facing columns)
+    for scene, kw in (("vfold-glossy", {"photons": 1_600_000, "column_bins": 32}), ("vfold", {})):
         s = sessions(scene, 96, FOLD_LAMPS, 64)
-        reports = estimate_session(s, ["local", "radiosity", "photon"], config())
+        reports = estimate_session(s, ["local", "radiosity", "photon"], config(**kw))
         out[scene] = (s, reports)
     return out
 
@@ -120,39 +125,60 @@ def fold_session(path, rig, name, scene, range_image, truth, renderer, spp):
 
 def test_glossy_fold_scanned_whole_rho_d_is_flat_with_method_three_where_method_two_is_biased(tmp_path):
     s = scanned_fold_session(tmp_path / "scanned", "vfold-glossy")
-    # 32 lamp-angle bins: at 16 the bins' interpolation error is ~1 % of the indirect light at the fold-facing
-    # columns, half the budget (docs/photon.md)
-    estimate_session(s, ["local", "radiosity", "photon"], config(photons=1_600_000, column_bins=32, gap_cap=1.0))
+    # the photons on the scene's own surface: the grid mesh, not bridged (straight_turn_deg = 0), no gap boost
+    estimate_session(s, ["local", "radiosity", "photon"],
+                     config(photons=1_600_000, column_bins=32, gap_cap=1.0, straight_turn_deg=0.0))
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.1, +0.4, -0.4, +1.2, -0.0 %
-                                           # (photon seeds 1, 2: max 1.7, 1.5 %)
-    assert ii.min() > 0.06                 # method II counts specular interreflection as albedo; measured +7..+13 %
+    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.3, +0.3, -0.8, +0.3, +0.7 %
+                                           # (photon seeds 1, 2: max 1.4, 1.0 %)
+    assert ii.min() > 0.06                 # method II counts specular interreflection as albedo; measured +7..+14 %
 
 
-def test_glossy_fold_with_unscanned_surface_method_three_halves_method_two_bias(folds):
+def test_glossy_fold_rho_d_is_flat_with_method_three_where_method_two_is_biased(folds):
     s, _ = folds["vfold-glossy"]
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    # the unscanned half of the faces is approximated by the gap boost (docs/photon.md): within 2 % for this
-    # photon seed only (worst band 1.9 %; seeds 1, 2: 2.3, 3.5 %; 1.6 M photons: 2.9-7.2 %, the model's bias)
-    assert np.abs(iii).mean() < 0.5 * np.abs(ii).mean()   # measured 1.4 % vs 14.3 %
-    assert ii.min() > 0.08                                 # Fig. 21's bias of method II
+    # the built-in fold, whose faces the scan holds only in part: bridged where the scan runs on straight, the
+    # gap boost for the rest (docs/photon.md)
+    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +0.5, +0.4, -0.2, -1.8, -0.1 %
+                                           # (photon seeds 1, 2: max 1.7, 1.2 %)
+    assert ii.min() > 0.08                 # Fig. 21's bias of method II; measured +11..+17 %
+
+
+def test_the_truth_is_a_fixed_point_of_the_joint_solver(folds):
+    # started from the true reflectance the solver must stay there. It did not while a point that no usable
+    # observation constrains took rho_d = 0: the surface the photons' mesh bridges takes its neighbours' values,
+    # and the fold lost a quarter of its indirect light (faces' rho_d +4 % after two iterations)
+    s, _ = folds["vfold-glossy"]
+    prep, cfg = prepare(s), load_estimation_config()
+    truth = s.read_truth()
+    p0 = at_points(prep, {"rho_d": truth[0], "rho_s": truth[1], "sigma": truth[2]})
+    n = len(p0[2])
+    states = (np.full(n, ESTIMATED, np.uint32), np.full(n, ESTIMATED, np.uint32), np.zeros(n, np.uint32))
+    res = estimate_photon(prep.obs, prep.images, s.rig.sensor, photon_model(prep, cfg.photon, p0), p0, states,
+                          dataclasses.replace(cfg.photon, tolerance=0.0), cfg.local, prep.surface.shape)
+    unobserved = ~usable_observations(prep.obs, prep.images, s.rig.sensor, cfg.local.cos_min).any(axis=0)
+    assert unobserved.sum() > 100 and np.array_equal(res.rho_d[unobserved], p0[0][unobserved])
+    faces = (np.abs(p0[0][:, 0] - p0[0][:, 2]) > 0.1) & ~unobserved   # the coloured faces, not the grey body
+    rel = (res.rho_d / p0[0]).mean(axis=1)[faces] - 1
+    assert len(res.iterations) > 2
+    assert abs(np.median(rel)) < 0.01            # measured +0.5 % (+4 % while they took 0)
 
 
 def test_diffuse_fold_methods_two_and_three_agree(folds):
     s, _ = folds["vfold"]
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    assert np.abs(iii - ii).max() < 0.04          # measured 2.2 % (Fig. 20: no difference)
+    assert np.abs(iii - ii).max() < 0.04          # measured 0.9 % (Fig. 20: no difference)
     assert np.abs(iii).max() < 0.05 and fold_bands(s, "local").max() > 0.15
 
 
 def test_duck_image_error_of_method_three_below_one_and_two(duck):
     _, r = duck
     img = {m: r[m]["image_error"]["mean"] for m in ("local", "radiosity", "photon")}
-    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.6 vs 11.7 (II), 12.0 (I)
+    assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.5 vs 11.7 (II), 12.0 (I)
     common = table3(r)
     assert common["photon"] == pytest.approx(img["photon"])                # III's own renderer is the common one
-    assert common["photon"] < 0.95 * common["radiosity"]                    # measured 10.6 vs 12.2
-    assert common["radiosity"] < 0.95 * common["local"]                     # measured 12.2 vs 14.2
+    assert common["photon"] < 0.95 * common["radiosity"]                    # measured 10.5 vs 12.2
+    assert common["radiosity"] < 0.95 * common["local"]                     # measured 12.2 vs 14.4
     s = duck[0]
     truth = s.read_truth()[0]
 
@@ -176,8 +202,8 @@ def test_duck_rho_d_of_method_three_has_no_tail_of_lobes_that_took_albedo(duck):
     for r in res.values():
         ok &= diffuse_state(r.flags) == ESTIMATED
     err = np.abs(res["photon"].params["rho_d"] - truth[0]).mean(-1)[ok] / truth[0].mean(-1)[ok]
-    assert err.mean() < 0.03                    # measured 2.2 % on the 3631 points all three estimate (was 3.5 %)
-    assert (err > 0.2).sum() < 0.02 * ok.sum()  # measured 8 points; was 125 (46 with 5.4's row interpolation)
+    assert err.mean() < 0.03                    # measured 2.15 % on the 3631 points all three estimate (was 3.5 %)
+    assert (err > 0.2).sum() < 0.02 * ok.sum()  # measured 9 points; was 125 (46 with 5.4's row interpolation)
 
 
 def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
@@ -300,4 +326,8 @@ def test_photon_config_section_is_validated_by_key(tmp_path):
         photon_config_from_dict({"bogus": 1})
     with pytest.raises(PhotonConfigError, match="photon.variant"):
         photon_config_from_dict({"variant": "robust"})
+    with pytest.raises(PhotonConfigError, match="photon.straight_turn_deg"):
+        photon_config_from_dict({"straight_turn_deg": 90.0})
+    with pytest.raises(PhotonConfigError, match="photon.straight_jump"):
+        photon_config_from_dict({"straight_jump": 0.0})
     assert load_estimation_config().photon == dataclasses.replace(PhotonConfig())

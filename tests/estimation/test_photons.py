@@ -12,6 +12,7 @@ from estimation.photons import (
     lamp_position_at,
     model_powers,
     photon_powers,
+    restrict_gather,
     specular_gather,
 )
 from estimation.rig import RigConfig, lamp_positions
@@ -142,3 +143,16 @@ def test_convex_sphere_has_no_interreflection():
                                np.ones(1), params, 10_000, 8, 3, 0.01, 0.5, 8, 50, 0)
     assert not model.interreflection and len(model.paths) == 0
     assert not indirect_irradiance(model.gather, np.zeros((0, 3))).any()
+
+
+def test_restricted_gather_gives_the_kept_points_their_values_and_the_others_none(fold):
+    _, model = photon_indirect(fold, 20_000)
+    params = fold["params"]
+    powers = model_powers(model, params)
+    keep = np.zeros(len(params[2]), bool)
+    keep[::3] = True
+    sub = restrict_gather(model.gather, keep)
+    full, part = specular_gather(model.gather, powers, params[2]), specular_gather(sub, powers, params[2])
+    assert sub.kernel.nnz < 0.5 * model.gather.kernel.nnz
+    np.testing.assert_allclose(part[:, keep], full[:, keep], rtol=1e-6, atol=0)
+    assert not part[:, ~keep].any() and full[:, ~keep].any()
