@@ -64,10 +64,11 @@ def grid_triangles(valid: np.ndarray, r: np.ndarray, depth_jump: float,
     a, b, c, d = i * n_cols + j, i * n_cols + jn, (i + 1) * n_cols + jn, (i + 1) * n_cols + j
     tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     ok = valid.reshape(-1)[tris].all(axis=1)
-    rr = np.where(valid, r, 0.0).reshape(-1)[tris]
+    rf = np.where(valid, r, 0.0).reshape(-1)
+    rr = rf[tris]
     short = (rr.max(axis=1) - rr.min(axis=1)) <= depth_jump
     if continued is not None:
-        rf, along_row, along_col = np.where(valid, r, 0.0).reshape(-1), *(m.reshape(-1) for m in continued)
+        along_row, along_col = (m.reshape(-1) for m in continued)
 
         def edge_ok(p: np.ndarray, q: np.ndarray, cont: np.ndarray) -> np.ndarray:
             return (np.abs(rf[p] - rf[q]) <= depth_jump) | cont
