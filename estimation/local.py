@@ -20,11 +20,11 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from estimation.config_table import check_values, config_from_table
-from estimation.noise import noise_sd
-from estimation.observe import T_BOTH, T_DIFF, Observations, select_points
-from estimation.rig import SensorConfig
-from estimation.states import (
+from estimation.core.config_table import check_values, config_from_table
+from estimation.core.noise import noise_sd
+from estimation.core.observe import T_BOTH, T_DIFF, Observations, select_points
+from estimation.core.rig import SensorConfig
+from estimation.core.states import (
     ESTIMATED,
     NOT_ESTIMABLE,
     NOTE_CLIPPED_EXCLUDED,
@@ -403,7 +403,7 @@ def estimate_local(
     gave one, before the diffuse part is subtracted from the T_both observations (eq. 6); NaN where it has
     nothing to fill from (the paper variant then leaves the lobe there not estimable).
     specular [N] bool restricts the specular fit to the points where a lobe can be measured
-    (estimation/scene_analysis.py); elsewhere the result is what the full fit gives a point without a lobe.
+    (estimation/planning/scene_analysis.py); elsewhere the result is what the full fit gives a point without a lobe.
     """
     radiance = to_radiance(images, sensor)
     usable = usable_observations(obs, images, sensor, cfg.cos_min)

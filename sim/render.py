@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimation.brdf import brdf, dot, half_angle, normalize, reflected_radiance, tangent_frame
-from estimation.raycast import offset_origins
-from estimation.rig import RigConfig, camera_rays, lamp_positions
+from estimation.core.brdf import brdf, dot, half_angle, normalize, reflected_radiance, tangent_frame
+from estimation.core.raycast import offset_origins
+from estimation.core.rig import RigConfig, camera_rays, lamp_positions
 from sim.scenes import Scene
 from sim.tracer import SceneTracer, SurfaceHits
 

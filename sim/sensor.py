@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimation.rig import SensorConfig
+from estimation.core.rig import SensorConfig
 
 
 def expose(radiance: np.ndarray, sensor: SensorConfig, rng: np.random.Generator | None) -> np.ndarray:

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimation.brdf import dot, normalize
-from estimation.raycast import RayCaster, surface_offset
+from estimation.core.brdf import dot, normalize
+from estimation.core.raycast import RayCaster, surface_offset
 from sim.scenes import Scene
 
 

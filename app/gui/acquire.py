@@ -1,9 +1,9 @@
-"""The GUI's acquisition steps: the range scan on its own, then app.acquisition.acquire for the captures.
+"""The GUI's acquisition steps: the range scan on its own, then app.acquisition.run.acquire for the captures.
 
 acquire() runs every remaining step of a session (range, plan, captures) and reuses what is recorded, so
 the Capture button calls it after the operator has scanned and planned (and perhaps edited the plan).
 The range scan alone is the same step acquire() takes first, kept here because acquire() has no way to
-stop after it; it uses the same checks (app.image_check), session writes, log line and events.
+stop after it; it uses the same checks (app.acquisition.image_check), session writes, log line and events.
 """
 
 from __future__ import annotations
@@ -12,13 +12,13 @@ import contextlib
 import threading
 import time
 
-from app.acquisition import AcquisitionAborted, AcquisitionError, AcquisitionResult, acquire
-from app.acquisition_events import AcquisitionEvent, EventSink, Stage
-from app.exr import ExrError, read_exr
+from app.acquisition.events import AcquisitionEvent, EventSink, Stage
+from app.acquisition.image_check import ImageRejected, check_range
+from app.acquisition.planning import load_planner_config
+from app.acquisition.run import AcquisitionAborted, AcquisitionError, AcquisitionResult, acquire
 from app.gui.lab_link import LabLink
-from app.image_check import ImageRejected, check_range
-from app.planning import load_planner_config
-from app.session import TRUTH, Session
+from app.session.exr import ExrError, read_exr
+from app.session.store import TRUTH, Session
 from drivers.digitizer import ScanKind
 from drivers.errors import DeviceError
 
@@ -71,7 +71,7 @@ def scan_range(session: Session, link: LabLink, events: EventSink, abort: thread
 
 
 def capture(session: Session, link: LabLink, events: EventSink, abort: threading.Event) -> AcquisitionResult:
-    """Everything the session still lacks (the planned captures, usually), through app.acquisition.acquire."""
+    """Everything the session still lacks (the planned captures, usually), through app.acquisition.run.acquire."""
     ready_for(session, link)
     meta = link.render_table() if link.simulated else {}
     return acquire(session, link.devices, link.spec.acquisition, planner=load_planner_config(), events=events,

@@ -1,8 +1,8 @@
 """The operator's actions: each runs the same app function as the CLI on a worker, then updates the views.
 
 Holds the GUI's state (the lab link, the open session, the plan shown) and nothing else: acquisition is
-app.acquisition (through app/gui/acquire.py), planning app.planning, estimation app.pipeline, re-lighting
-app.relight; the views only display and emit requests.
+app.acquisition.run (through app/gui/acquire.py), planning app.acquisition.planning, estimation
+app.methods.pipeline, re-lighting app.methods.relight; the views only display and emit requests.
 """
 
 from __future__ import annotations
@@ -18,8 +18,10 @@ import numpy as np
 from PySide6.QtCore import QObject
 from PySide6.QtGui import QImage
 
-from app.acquisition_events import AcquisitionEvent, Stage
-from app.config import rig_for
+from app.acquisition.events import AcquisitionEvent, Stage
+from app.acquisition.planning import PlanOutcome, load_planner_config, log_fields, plan_session, replan, with_choices
+from app.acquisition.scan import format_summary
+from app.configs import rig_for
 from app.gui import acquire
 from app.gui.devices import DevicesPanel
 from app.gui.imaging import auto_exposure, to_qimage, tone_map
@@ -35,11 +37,9 @@ from app.gui.views.range_view import RangeView
 from app.gui.views.relight_view import RelightView
 from app.gui.views.results_view import ResultsView
 from app.gui.workers import Aborted, Callbacks, Report, TaskRunner
-from app.pipeline import METHODS, estimate_session
-from app.planning import PlanOutcome, load_planner_config, log_fields, plan_session, replan, with_choices
-from app.relight import RigLampRender, Surface, has_forward_model, render_rig_lamp, session_surface
-from app.scan import format_summary
-from app.session import Session
+from app.methods.pipeline import METHODS, estimate_session
+from app.methods.relight import RigLampRender, Surface, has_forward_model, render_rig_lamp, session_surface
+from app.session.store import Session
 
 log = logging.getLogger(__name__)
 
@@ -420,7 +420,7 @@ class Controller(QObject):
     # ------------------------------------------------------------ capture
 
     def capture(self) -> None:
-        """The lamps still missing, through app.acquisition (range scan and plan too if they are missing)."""
+        """The lamps still missing, through app.acquisition.run (range scan and plan too if they are missing)."""
         if not self._need("capture"):
             return
         path, link = self.session_path, self.link

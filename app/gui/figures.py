@@ -9,8 +9,8 @@ import numpy as np
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.figure import Figure
 
-from estimation.rig import RigConfig
-from estimation.states import STATE_NAMES, overall_state
+from estimation.core.rig import RigConfig
+from estimation.core.states import STATE_NAMES, overall_state
 
 STATE_COLOURS = {0: "#dddddd", 1: "#2e7d32", 2: "#9ccc65", 3: "#ffb300", 4: "#c62828"}
 

@@ -1,4 +1,4 @@
-"""The GUI's connection to a lab: app.lab's devices held open between operations (no Qt, no driver logic)."""
+"""The GUI's connection to a lab: app.acquisition.devices held open between operations (no Qt, no drivers)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.lab import LabDevices, LabSpec, load_lab, open_lab
-from app.scan import RENDER_DEFAULTS
-from app.session import Session
-from app.simulate import SimOptions
-from app.turntable import SimTurntable
-from estimation.rig import RigConfig
+from app.acquisition.devices import LabDevices, LabSpec, load_lab, open_lab
+from app.acquisition.scan import RENDER_DEFAULTS
+from app.acquisition.simulate import SimOptions
+from app.acquisition.turntable import SimTurntable
+from app.session.store import Session
+from estimation.core.rig import RigConfig
 
 
 @dataclass(frozen=True)

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
+from app.acquisition.planning import PlanOutcome, plan_range, replan
 from app.gui.imaging import auto_exposure, tone_map
 from app.gui.steps import Step, session_steps
-from app.planning import PlanOutcome, plan_range, replan
-from app.session import Session
-from estimation.planner import PlannerConfig
-from estimation.rig import RigConfig
-from estimation.surface import range_to_mesh
+from app.session.store import Session
+from estimation.core.rig import RigConfig
+from estimation.core.surface import range_to_mesh
+from estimation.planning.planner import PlannerConfig
 
 THUMBS = 12
 LOG_LINES = 200

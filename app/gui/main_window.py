@@ -15,7 +15,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.config import configs_dir
+from app.configs import configs_dir
 from app.gui.controller import Controller, Views
 from app.gui.devices import DevicesPanel
 from app.gui.message_bar import MessageBar
@@ -26,7 +26,7 @@ from app.gui.views.plan_view import PlanView
 from app.gui.views.range_view import RangeView
 from app.gui.views.relight_view import RelightView
 from app.gui.views.results_view import ResultsView
-from app.pipeline import METHODS, load_estimation_config
+from app.methods.pipeline import METHODS, load_estimation_config
 
 VIEW_NAMES = ("range", "plan", "capture", "estimate", "results", "relight")
 ABORT_STYLE = ("QPushButton { background:#c62828; color:white; font-weight:bold; border-radius:4px; padding:6px 18px; }"

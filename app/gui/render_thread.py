@@ -13,7 +13,7 @@ from PySide6.QtCore import QThread, Signal
 from PySide6.QtGui import QImage
 
 from app.gui.imaging import auto_exposure, to_qimage, tone_map
-from app.relight import RelightScene, Surface, ViewSpec, render_relit, view_scene
+from app.methods.relight import RelightScene, Surface, ViewSpec, render_relit, view_scene
 
 
 @dataclass(frozen=True)

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from estimation.core.observe import NOT_VISIBLE, T_BOTH, T_DIFF, T_NONE, Observations
+from estimation.core.rig import SensorConfig
+from estimation.core.states import ESTIMATED, NOT_ESTIMABLE, NOTE_CLIPPED_EXCLUDED, NOTE_ILL_CONDITIONED
 from estimation.local import LocalConfig, estimate_local
-from estimation.observe import NOT_VISIBLE, T_BOTH, T_DIFF, T_NONE, Observations
-from estimation.rig import SensorConfig
-from estimation.states import ESTIMATED, NOT_ESTIMABLE, NOTE_CLIPPED_EXCLUDED, NOTE_ILL_CONDITIONED
 
 SENSOR = SensorConfig()
 QUIET = SensorConfig(read_noise=1e-6, full_well=1e12, bits=0)

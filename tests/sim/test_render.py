@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from estimation.rig import RigConfig, camera_rays, lamp_positions
+from estimation.core.rig import RigConfig, camera_rays, lamp_positions
 from sim.render import Lights, Renderer, RenderSettings, direct_light, trace_indirect
 from sim.scenes import Scene, get_scene
 from sim.tracer import SceneTracer

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from estimation.rig import SensorConfig
+from estimation.core.rig import SensorConfig
 from sim.sensor import clipped, expose
 
 

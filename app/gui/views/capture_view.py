@@ -20,7 +20,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.acquisition_events import AcquisitionEvent, Stage
+from app.acquisition.events import AcquisitionEvent, Stage
 from app.gui.imaging import to_qimage
 
 THUMBS = 12
@@ -45,7 +45,7 @@ class CaptureView(QWidget):
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.capture_button = QPushButton("Capture")
-        self.capture_button.setToolTip("app.acquisition: each planned lamp not yet stored, alone and verified by "
+        self.capture_button.setToolTip("app.acquisition.run: each planned lamp not yet stored, alone and verified by "
                                        "read-back; range scan and plan first if they are missing")
         self.capture_button.clicked.connect(self.capture_requested)
         self.abort_button = QPushButton("Abort capture")

@@ -6,10 +6,10 @@ from PySide6.QtCore import Signal
 from PySide6.QtGui import QFont
 from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
 
+from app.acquisition.planning import PlanOutcome, draw_coverage
 from app.gui.plot_canvas import PlotCanvas
 from app.gui.views.lamp_grid import LampGrid
-from app.planning import PlanOutcome, draw_coverage
-from estimation.planner import CLASSIFICATIONS, PLANNERS
+from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
 
 
 def table1_text(report: dict) -> str:

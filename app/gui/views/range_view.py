@@ -8,7 +8,7 @@ from PySide6.QtWidgets import QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWi
 
 from app.gui.figures import draw_range
 from app.gui.plot_canvas import PlotCanvas
-from estimation.rig import RigConfig
+from estimation.core.rig import RigConfig
 
 
 class RangeView(QWidget):

@@ -19,8 +19,8 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.relight import VIEWS, ViewSpec, default_light, light_marker, light_position
-from estimation.rig import RigConfig
+from app.methods.relight import VIEWS, ViewSpec, default_light, light_marker, light_position
+from estimation.core.rig import RigConfig
 
 DIRECT_ONLY = ("The dragged light is direct light (eq. 1) with shadow rays: no method renders "
                "interreflection for an arbitrary light.")

@@ -8,9 +8,9 @@ from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QVBoxLayout, QWidg
 
 from app.gui.figures import draw_params
 from app.gui.plot_canvas import PlotCanvas
-from app.session import Results
-from estimation.rig import RigConfig
-from estimation.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state, specular_state
+from app.session.store import Results
+from estimation.core.rig import RigConfig
+from estimation.core.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state, specular_state
 
 
 def coverage_text(report: dict, flags: np.ndarray) -> str:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from app.session import toml_dumps
+from app.session.store import toml_dumps
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")   # before pytest-qt makes the QApplication
 
@@ -75,9 +75,9 @@ def idle(qtbot) -> Callable[..., None]:
 @pytest.fixture
 def external_lab(tmp_path: Path) -> Iterator[tuple[object, Path]]:
     """A simulated lab the test runs itself (slow turns), and a lab TOML naming its ports: real hardware to the GUI."""
-    from app.config import rig_for
-    from app.simulate import SimOptions
-    from app.turntable import SimTurntable
+    from app.acquisition.simulate import SimOptions
+    from app.acquisition.turntable import SimTurntable
+    from app.configs import rig_for
     from sim.lab import SimLab, parse_sim_config
 
     data = lab_data(sim={"scan_seconds": 0.3, "progress_steps": 3})
@@ -96,10 +96,10 @@ def external_lab(tmp_path: Path) -> Iterator[tuple[object, Path]]:
 @pytest.fixture(scope="module")
 def estimated_session(tmp_path_factory) -> Path:
     """A recorded 32 x 32 duck session, planned, captured and estimated with method I (shared by a module)."""
-    from app.config import rig_for
-    from app.pipeline import estimate_session, load_estimation_config
-    from app.planning import load_planner_config, plan_range, scene_range
-    from app.simulate import SimOptions, simulate_session
+    from app.acquisition.planning import load_planner_config, plan_range, scene_range
+    from app.acquisition.simulate import SimOptions, simulate_session
+    from app.configs import rig_for
+    from app.methods.pipeline import estimate_session, load_estimation_config
 
     rig = rig_for(None, SIZE, SIZE)
     lamps = plan_range(scene_range("duck", rig), rig, load_planner_config()).report["selected"]

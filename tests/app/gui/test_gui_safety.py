@@ -6,7 +6,7 @@ from pathlib import Path
 
 from PySide6.QtCore import Qt
 
-from app.session import Session
+from app.session.store import Session
 
 SIZE = 32
 SLOW = {"scan_seconds": 0.3, "progress_steps": 3}

@@ -7,9 +7,9 @@ import json
 import numpy as np
 from PySide6.QtCore import Qt
 
-from app.session import Session
-from app.simulate import SimOptions, simulate_session
-from estimation.rig import RigConfig
+from app.acquisition.simulate import SimOptions, simulate_session
+from app.session.store import Session
+from estimation.core.rig import RigConfig
 
 SIZE = 32
 

@@ -9,8 +9,8 @@ import pytest
 from PySide6.QtCore import Qt
 from PySide6.QtGui import QImage
 
-from app.cli import main
-from app.session import Session
+from app.cli.main import main
+from app.session.store import Session
 
 
 def opened(make_window, idle, path):

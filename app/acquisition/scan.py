@@ -1,0 +1,221 @@
+"""`refscan scan`: create (or resume) a session, run it in the lab, show the progress.
+
+prepare() checks everything the user asked for and touches nothing; run() starts the simulated lab if the lab
+TOML is simulated, connects the devices, creates the session (or reopens it) and calls app.acquisition.run.acquire.
+A session records what it was scanned with ([acquisition] lab, [session] scene and seed, [render]), so
+`refscan scan --resume DIR` needs nothing else.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, TextIO
+
+from app.acquisition.devices import LabDevices, LabSpec, load_lab, open_lab
+from app.acquisition.events import AcquisitionEvent, EventSink, Stage
+from app.acquisition.planning import load_planner_config
+from app.acquisition.run import AcquisitionError, AcquisitionResult, acquire
+from app.acquisition.simulate import SimOptions
+from app.acquisition.turntable import SimTurntable
+from app.cli.progress import ProgressBar
+from app.configs import configs_dir, rig_for
+from app.session.atomic import is_temp_file
+from app.session.store import MANIFEST, TRUTH, Session, SessionError
+from drivers.errors import DeviceError
+from estimation.core.rig import RigConfig
+from estimation.planning.planner import PlannerConfig
+
+DEFAULT_LAB = "lab-sim.toml"
+DEFAULT_SCENE = "duck"
+RENDER_DEFAULTS = MappingProxyType({"spp": 16, "bounces": 3, "noise": "default"})
+
+
+@dataclass(frozen=True)
+class ScanRequest:
+    """What the command line asked for; None = not given (defaults, or the recorded value on resume)."""
+
+    out: Path
+    lab: str | None = None
+    resume: bool = False
+    scene: str | None = None
+    object_name: str | None = None
+    rig: str | None = None
+    rows: int | None = None
+    cols: int | None = None
+    seed: int | None = None
+    spp: int | None = None
+    bounces: int | None = None
+    noise: str | None = None
+    held_out: tuple[int, ...] | None = None
+    planner_config: str | None = None
+
+
+@dataclass(frozen=True)
+class ScanSetup:
+    """A checked request: the lab, the rig, the turntable's scene, and the session to resume (if any)."""
+
+    out: Path
+    lab: LabSpec
+    rig: RigConfig
+    scene: str | None
+    object_name: str
+    options: SimOptions | None
+    held_out: tuple[int, ...]
+    planner: PlannerConfig
+    session: Session | None
+    clear_debris: bool = False
+    planner_path: str | None = None
+
+
+def prepare(request: ScanRequest) -> ScanSetup:
+    """Check the request against the lab config and (on --resume) the recorded session; no side effects."""
+    out = Path(request.out)
+    if request.resume and (out / MANIFEST).is_file():
+        return _prepare_resume(request, Session.open(out, require_range=False))
+    debris = _only_debris(out)
+    if not request.resume and out.is_dir() and any(out.iterdir()):
+        raise SessionError(f"session {out}: a non-empty directory already exists; finish it with "
+                           f"`refscan scan --resume {out}` or choose another --out")
+    if request.resume and out.is_dir() and any(out.iterdir()) and not debris:
+        raise SessionError(f"session {out}: {MANIFEST} is missing; this is not a session to resume")
+    return _prepare_new(request, clear_debris=request.resume and debris)
+
+
+def _only_debris(out: Path) -> bool:
+    """True when `out` holds nothing but temp files of an interrupted first write."""
+    entries = list(out.iterdir()) if out.is_dir() else []
+    return bool(entries) and all(is_temp_file(e) for e in entries)
+
+
+def sim_options(spp: int | None, bounces: int | None, noise: str | None, seed: int | None) -> SimOptions:
+    """Render options of the simulated digitizer, the defaults filling what was not given."""
+    given = {"spp": spp, "bounces": bounces, "noise": noise}
+    return SimOptions(seed=seed or 0, **{k: v if given[k] is None else given[k] for k, v in RENDER_DEFAULTS.items()})
+
+
+def _prepare_new(request: ScanRequest, clear_debris: bool) -> ScanSetup:
+    """A new session's setup from the request and the defaults."""
+    lab = load_lab(request.lab or configs_dir() / DEFAULT_LAB)
+    rig = rig_for(request.rig, request.rows, request.cols)
+    if lab.simulated:
+        scene = request.scene or DEFAULT_SCENE
+        options: SimOptions | None = sim_options(request.spp, request.bounces, request.noise, request.seed)
+    else:
+        for flag in ("scene", "seed", "spp", "bounces", "noise"):
+            if getattr(request, flag) is not None:
+                raise ValueError(f"--{flag} only applies to a simulated lab; {lab.path} drives real hardware")
+        scene, options = None, None
+    held = _check_held_out(request.held_out or (), rig)
+    name = request.object_name or scene or "object"
+    return ScanSetup(Path(request.out), lab, rig, scene, name, options, held,
+                     load_planner_config(request.planner_config), None, clear_debris, request.planner_config)
+
+
+def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
+    """A resumed session's setup: what it recorded, with the request checked against it."""
+    recorded = session.manifest
+    acq = recorded.get("acquisition", {})
+    lab_path = request.lab or acq.get("lab")
+    if not lab_path:
+        raise SessionError(f"session {session.path}: no [acquisition] lab recorded; pass --lab")
+    lab = load_lab(lab_path)
+    render = recorded.get("render", {})
+    given = {"scene": (request.scene, session.scene), "seed": (request.seed, session.seed),
+             "rows": (request.rows, session.rig.n_rows), "cols": (request.cols, session.rig.n_cols),
+             "held-out": (list(request.held_out) if request.held_out is not None else None, session.held_out),
+             **{k: (getattr(request, k), render.get(k)) for k in RENDER_DEFAULTS}}
+    for flag, (asked, have) in given.items():
+        if asked is not None and asked != have:
+            raise ValueError(f"--{flag} {asked} differs from the session's recorded {have!r} ({session.path})")
+    if request.rig is not None:
+        raise ValueError("--rig cannot change on --resume: the session records its rig")
+    options = None
+    if lab.simulated:
+        if session.scene is None:
+            raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
+        options = SimOptions(seed=session.seed or 0, **{k: render.get(k, v) for k, v in RENDER_DEFAULTS.items()})
+    planner_path = request.planner_config or acq.get("planner_config")
+    return ScanSetup(session.path, lab, session.rig, session.scene, session.object_name, options,
+                     tuple(session.held_out), load_planner_config(planner_path), session, planner_path=planner_path)
+
+
+def _check_held_out(lamps: tuple[int, ...], rig: RigConfig) -> tuple[int, ...]:
+    """Held-out lamp indices on the rig, distinct."""
+    bad = [p for p in lamps if not 0 <= p < rig.n_lamps]
+    if bad:
+        raise ValueError(f"--held-out: {bad} not in 0..{rig.n_lamps - 1}")
+    return tuple(dict.fromkeys(lamps))
+
+
+def run(setup: ScanSetup, events: EventSink | None = None, abort: threading.Event | None = None,
+        **sim_overrides: Any) -> tuple[Session, AcquisitionResult]:
+    """Start the lab, connect, create or reopen the session, and acquire it; every lamp is off afterwards."""
+    turntable = SimTurntable(setup.scene, setup.rig, setup.options) if setup.options and setup.scene else None
+    with open_lab(setup.lab, turntable, **sim_overrides) as lab_config:
+        try:
+            devices = LabDevices.connect(lab_config)
+        except DeviceError as exc:
+            raise AcquisitionError(exc.device, f"connect: {exc.step}", exc.detail) from exc
+        with devices:
+            session = setup.session or _create(setup)
+            if turntable is not None and not (session.path / TRUTH).is_file():
+                session.write_truth(*turntable.truth())
+            meta = _render_table(setup.options) if setup.options else {}
+            result = acquire(session, devices, setup.lab.acquisition, planner=setup.planner, events=events,
+                             abort=abort, capture_meta=meta)
+    return session, result
+
+
+def _create(setup: ScanSetup) -> Session:
+    """The new session, recording what it is scanned with."""
+    extra: dict[str, dict] = {"acquisition": {"lab": str(setup.lab.path), "simulated": setup.lab.simulated}}
+    if setup.planner_path:
+        extra["acquisition"]["planner_config"] = str(Path(setup.planner_path).resolve())
+    if setup.options is not None:
+        extra["render"] = _render_table(setup.options)
+    session = Session.create(setup.out, setup.rig, setup.object_name, scene=setup.scene,
+                             seed=setup.options.seed if setup.options else None, extra=extra,
+                             overwrite=setup.clear_debris)
+    if setup.held_out:
+        session.set_held_out(list(setup.held_out))
+    return session
+
+
+def _render_table(options: SimOptions) -> dict:
+    """How the simulated digitizer renders: the [render] table and each capture's metadata."""
+    return {"spp": options.spp, "bounces": options.bounces, "noise": options.noise}
+
+
+class ProgressView:
+    """Shows acquisition events on stderr: a line per stage, a ProgressBar over the captures."""
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.bar: ProgressBar | None = None
+
+    def __call__(self, event: AcquisitionEvent) -> None:
+        """Show one event."""
+        if event.stage == Stage.CAPTURE:
+            if self.bar is None:
+                self.bar = ProgressBar(event.n, "scan", self.stream).__enter__()
+            if event.percent is None or self.bar.tty:
+                self.bar.update(event.k, event.message)
+            return
+        if event.final and self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar = None
+        if event.percent is None:
+            print(f"scan: {event.message}", file=self.stream, flush=True)
+
+
+def format_summary(session: Session, result: AcquisitionResult) -> str:
+    """What the scan did, in one or two lines."""
+    median = result.overhead_median()
+    overhead = f", acquisition overhead {median:.3f} s/lamp (median)" if median is not None else ""
+    return (f"scanned session {session.path} ({session.rig.n_rows}x{session.rig.n_cols}): "
+            f"{len(result.captured)} captured, {len(result.reused)} already stored, "
+            f"{result.seconds:.1f} s{overhead}")

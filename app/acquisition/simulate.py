@@ -1,0 +1,79 @@
+"""Simulated sessions: render a built-in scene on the rig and record it as a session directory."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.session.store import Session
+from estimation.core.rig import RigConfig
+from sim.render import Renderer, RenderSettings
+from sim.scenes import get_scene
+from sim.sensor import expose
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """How a simulated session is rendered and exposed."""
+
+    spp: int = 16
+    bounces: int = 3
+    noise: str = "default"    # "none" (exact radiance, clipped) or "default" (the rig's sensor model)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.noise not in ("none", "default"):
+            raise ValueError(f"noise must be 'none' or 'default', not {self.noise!r}")
+
+
+def capture_seeds(seed: int, lamp: int) -> tuple[int, int]:
+    """Independent render and sensor seeds for one lamp's capture (deterministic in seed and lamp)."""
+    a, b = np.random.SeedSequence([seed, lamp]).generate_state(2)
+    return int(a), int(b)
+
+
+def simulated_capture(renderer: Renderer, lamps: Sequence[int], options: SimOptions, key: int) -> np.ndarray:
+    """One exposed texture image with `lamps` lit; `key` picks the noise stream (e.g. the lamp index)."""
+    render_seed, noise_seed = capture_seeds(options.seed, key)
+    rad = renderer.capture(lamps, RenderSettings(spp=options.spp, bounces=options.bounces, seed=render_seed))
+    rng = None if options.noise == "none" else np.random.default_rng(noise_seed)
+    return expose(rad, renderer.rig.sensor, rng)
+
+
+def parse_lamps(text: str, n_lamps: int) -> list[int]:
+    """'all' or a comma list like '0,5,11' -> lamp indices, checked against the rig."""
+    if text.strip().lower() == "all":
+        return list(range(n_lamps))
+    try:
+        lamps = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"--lamps must be 'all' or comma-separated integers, not {text!r}") from None
+    bad = [p for p in lamps if not 0 <= p < n_lamps]
+    if bad or not lamps:
+        raise ValueError(f"--lamps: {bad or text!r} not in 0..{n_lamps - 1}")
+    return list(dict.fromkeys(lamps))
+
+
+def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig: RigConfig,
+                     options: SimOptions, held_out: Sequence[int] = (),
+                     progress: Callable[[int, int, int], None] | None = None) -> Session:
+    """Render range, truth and one capture per lamp of a built-in scene into a new session at `out`."""
+    scene = get_scene(scene_name)
+    session = Session.create(out, rig, scene_name, scene=scene_name, seed=options.seed)
+    renderer = Renderer(scene, rig)
+    session.write_range(renderer.range_image().astype(np.float32))
+    session.write_truth(*renderer.truth())
+    session.set_plan(list(lamps))
+    if held_out:
+        session.set_held_out(list(held_out))
+    todo = list(lamps) + [p for p in held_out if p not in lamps]
+    for k, lamp in enumerate(todo):
+        img = simulated_capture(renderer, [lamp], options, lamp)
+        session.write_capture(lamp, img, spp=options.spp, bounces=options.bounces, noise=options.noise)
+        session.log("capture", lamp=lamp)
+        if progress:
+            progress(k + 1, len(todo), lamp)
+    return session

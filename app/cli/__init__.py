@@ -1,0 +1,1 @@
+"""The `refscan` command lines (only this package imports the GUI)."""

@@ -1,0 +1,101 @@
+"""`refscan report`, `refscan stress` and `refscan reestimate`: their argument parsers and commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from app.cli.progress import ProgressBar
+from app.methods.pipeline import estimation_config_data, load_estimation_config, parse_methods, with_variant
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add the three sub-commands to the refscan parser."""
+    p = sub.add_parser("report", help="write report.md and its figures for a session's results (default "
+                                      "SESSION/report/)")
+    p.add_argument("session")
+    p.add_argument("--out", help="report directory (default SESSION/report); never the session's own data")
+    p.add_argument("--config", help="estimation TOML used by the methods' forward models (default "
+                                    "configs/estimation.toml)")
+
+    p = sub.add_parser("stress", help="run the stiff and extreme cases on small generated sessions")
+    p.add_argument("--json", action="store_true", help="one JSON document")
+    p.add_argument("--case", action="append", help="run only this case (repeatable; names as printed)")
+    p.add_argument("--config", help="estimation TOML (default configs/estimation.toml)")
+
+    p = sub.add_parser("reestimate", help="re-estimate recorded sessions in a process pool or on a Dask cluster")
+    p.add_argument("sessions", nargs="+", metavar="DIR")
+    p.add_argument("--methods", help="comma list of local (I), radiosity (II), photon (III); default: every "
+                                     "registered method")
+    p.add_argument("--variant", choices=("paper", "robust", "joint"), help="as for refscan estimate")
+    p.add_argument("--config", help="estimation TOML (default configs/estimation.toml); sent to every worker")
+    p.add_argument("--workers", type=int, default=2, help="local processes (default 2; ignored with --scheduler)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a Dask distributed scheduler (docs/reestimate.md)")
+    p.add_argument("--full", action="store_true", help="leave nothing out (the full path; for measuring savings)")
+    p.add_argument("--json", action="store_true")
+
+
+def cmd_report(a: argparse.Namespace) -> int:
+    """refscan report."""
+    from app.quality.report import format_outcome, write_report
+
+    print(format_outcome(write_report(a.session, a.out, load_estimation_config(a.config))))
+    return 0
+
+
+def cmd_stress(a: argparse.Namespace) -> int:
+    """refscan stress: 0 when every case passes, 1 otherwise."""
+    from app.quality.stress import cases, run_stress
+
+    known = [c.name for c in cases()]
+    bad = [n for n in a.case or [] if n not in known]
+    if bad:
+        raise ValueError(f"unknown stress case {bad[0]!r}; choose from: {'; '.join(known)}")
+    results = run_stress(load_estimation_config(a.config), a.case,
+                         on_result=None if a.json else lambda r: print(r.line(), flush=True))
+    passed = all(r.passed for r in results)
+    if a.json:
+        print(json.dumps({"passed": passed, "seconds": round(sum(r.seconds for r in results), 2),
+                          "cases": [{"name": r.name, "passed": r.passed, "figure": r.figure,
+                                     "problems": list(r.problems), "notes": list(r.notes),
+                                     "seconds": round(r.seconds, 2)} for r in results]}, indent=2))
+    else:
+        print(f"{sum(r.passed for r in results)} of {len(results)} cases passed in "
+              f"{sum(r.seconds for r in results):.1f} s")
+    return 0 if passed else 1
+
+
+def cmd_reestimate(a: argparse.Namespace) -> int:
+    """refscan reestimate: 0 when every session was re-estimated, 1 when some failed."""
+    from app.quality.reestimate import format_summary, run_dask, run_pool, session_paths
+
+    methods = parse_methods(a.methods) if a.methods else _registered()
+    config = estimation_config_data(a.config)
+    with_variant(load_estimation_config(a.config), a.variant)           # a bad config fails here, not on workers
+    paths = session_paths(a.sessions)
+    where = f"Dask scheduler {a.scheduler}" if a.scheduler else f"{max(1, a.workers)} local processes"
+    print(f"reestimate: {len(paths)} sessions, methods {','.join(methods)}, on {where}", file=sys.stderr)
+    with ProgressBar(len(paths), "reestimate") as bar:
+        count = [0]
+
+        def tick(res: dict) -> None:
+            count[0] += 1
+            bar.update(count[0], ("ok " if res["ok"] else "FAILED ") + res["session"])
+
+        if a.scheduler:
+            results = run_dask(paths, methods, config, a.scheduler, a.variant, not a.full, tick)
+        else:
+            results = run_pool(paths, methods, config, a.variant, a.workers, not a.full, tick)
+    print(json.dumps(results, indent=2) if a.json else format_summary(results))
+    return 0 if all(r["ok"] for r in results) else 1
+
+
+def _registered() -> list[str]:
+    """Every registered method, in the pipeline's order."""
+    from app.methods.pipeline import METHODS
+
+    return list(METHODS)
+
+
+COMMANDS = {"report": cmd_report, "stress": cmd_stress, "reestimate": cmd_reestimate}

@@ -1,0 +1,95 @@
+"""The command-line side of `refscan scan` and `refscan sim-lab`: arguments, exit codes, messages."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from app.acquisition import scan
+from app.acquisition.devices import load_lab, run_sim_lab
+from app.acquisition.run import AcquisitionError
+from app.acquisition.turntable import SimTurntable
+from app.configs import configs_dir, rig_for
+from sim.scenes import SCENE_NAMES
+
+EXIT_DEVICE = 1
+
+
+def lamp_list(text: str) -> tuple[int, ...]:
+    """A comma list of lamp numbers ('' = none); ranges are checked against the rig later."""
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ValueError(f"--held-out must be comma-separated integers, not {text!r}") from None
+
+
+def _add_render_args(p: argparse.ArgumentParser) -> None:
+    """What the simulated digitizer renders (simulated labs only)."""
+    p.add_argument("--scene", help=f"simulated lab: what is on the turntable (default duck): {', '.join(SCENE_NAMES)}")
+    p.add_argument("--rig", help="rig TOML (default configs/rig.toml)")
+    p.add_argument("--rows", type=int, help="image rows (default: the rig's)")
+    p.add_argument("--cols", type=int, help="image columns (default: the rig's)")
+    p.add_argument("--seed", type=int, help="simulated lab: random seed of renders and sensor noise (default 0)")
+    p.add_argument("--spp", type=int, help="simulated lab: indirect paths per pixel (default 16)")
+    p.add_argument("--bounces", type=int, help="simulated lab: reflections after the first (default 3)")
+    p.add_argument("--noise", choices=("none", "default"), help="simulated lab: sensor noise model (default default)")
+
+
+def add_scan_parser(sub: argparse._SubParsersAction) -> None:
+    """`refscan scan`."""
+    p = sub.add_parser("scan", help="acquire a session in the lab: range scan, plan, a capture per planned lamp",
+                       description="Acquire a session (docs/acquisition.md). A simulated lab TOML starts the "
+                                   "simulated devices in this process; a real one connects to its ports.")
+    p.add_argument("session", nargs="?", help="session directory (same as --out; typical with --resume)")
+    p.add_argument("--lab", help="lab TOML (default configs/lab-sim.toml; on --resume the recorded one)")
+    p.add_argument("--out", help="session directory to create")
+    p.add_argument("--resume", action="store_true",
+                   help="finish an interrupted session: captures only what is not stored and verified")
+    p.add_argument("--object", help="name of the scanned object (default: the scene's name)")
+    p.add_argument("--held-out", help="extra lamps captured for checking, not for estimation (comma list)")
+    p.add_argument("--config", help="estimation TOML whose [planner] plans the lamps (default configs/estimation.toml)")
+    _add_render_args(p)
+
+
+def add_sim_lab_parser(sub: argparse._SubParsersAction) -> None:
+    """`refscan sim-lab`."""
+    p = sub.add_parser("sim-lab", help="run the simulated digitizer and relay board until Ctrl-C")
+    p.add_argument("--config", default=str(configs_dir() / "lab-sim.toml"), help="lab TOML (default %(default)s)")
+    _add_render_args(p)
+
+
+def _out(a: argparse.Namespace) -> Path:
+    """The session directory from --out or the positional argument."""
+    if a.out and a.session and Path(a.out) != Path(a.session):
+        raise ValueError(f"two session directories given: {a.session} and --out {a.out}")
+    where = a.out or a.session
+    if not where:
+        raise ValueError("say where the session goes: --out DIR (or --resume DIR)")
+    return Path(where)
+
+
+def cmd_scan(a: argparse.Namespace) -> int:
+    """refscan scan: 0 done, 1 a device or step failed (lamps off; --resume continues), 2 bad input."""
+    request = scan.ScanRequest(
+        out=_out(a), lab=a.lab, resume=a.resume, scene=a.scene, object_name=a.object, rig=a.rig, rows=a.rows,
+        cols=a.cols, seed=a.seed, spp=a.spp, bounces=a.bounces, noise=a.noise,
+        held_out=lamp_list(a.held_out) if a.held_out is not None else None, planner_config=a.config)
+    setup = scan.prepare(request)
+    try:
+        session, result = scan.run(setup, scan.ProgressView())
+    except AcquisitionError as exc:
+        print(f"refscan: scan failed: {exc}", file=sys.stderr)
+        print(f"refscan: all lamps are off; continue with: refscan scan --resume {setup.out}", file=sys.stderr)
+        return EXIT_DEVICE
+    print(scan.format_summary(session, result))
+    return 0
+
+
+def cmd_sim_lab(a: argparse.Namespace) -> int:
+    """refscan sim-lab: the simulated lab with a scene on its turntable, until Ctrl-C."""
+    spec = load_lab(a.config)
+    options = scan.sim_options(a.spp, a.bounces, a.noise, a.seed)
+    turntable = SimTurntable(a.scene or scan.DEFAULT_SCENE, rig_for(a.rig, a.rows, a.cols), options)
+    print(f"turntable: {turntable.scene} at {turntable.rig.n_rows}x{turntable.rig.n_cols}", flush=True)
+    return run_sim_lab(spec, turntable)

@@ -1,0 +1,206 @@
+"""What every estimation method shares: the session's mesh, observation geometry and captured values."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.methods.savings import shadow_rays_seconds
+from app.session.store import Session
+from estimation.core.fill import fill
+from estimation.core.observe import Observations, observation_geometry, select_lamps
+from estimation.core.states import (
+    COLUMN_INTERPOLATED,
+    ESTIMATED,
+    NO_SURFACE,
+    NOT_ESTIMABLE,
+    WINDOW_FILLED,
+    overall_state,
+    pack_flags,
+)
+from estimation.core.surface import GridMesh, range_to_mesh, valid_range
+from estimation.planning.scene_analysis import (
+    SceneAnalysis,
+    analyse_scene,
+    capture_has_signal,
+    interreflection_possible,
+    usable_for_coverage,
+)
+
+
+class PipelineError(ValueError):
+    """The session or the request cannot be estimated; the message says why."""
+
+
+@dataclass
+class Prepared:
+    """What every method shares: the mesh, the observation geometry and the captured values at surface pixels."""
+
+    session: Session
+    mesh: GridMesh
+    obs: Observations
+    images: np.ndarray                  # [P, N, 3] recorded values in the order of obs.lamps
+    surface: np.ndarray                 # [R, C] pixels with a usable range value
+    wall_s: dict[str, float]
+    skipped: list[dict]                 # {"stage", "why", "saved_s", "saved_how"} per stage left out
+    analysis: SceneAnalysis | None = None   # what the scene needs (estimation/planning/scene_analysis.py)
+    prune: bool = True                  # False: the full path, nothing left out (for measuring the saving)
+    dropped_lamps: tuple[int, ...] = ()     # captured lamps left out because they add no coverage
+
+    def interreflection(self, rays_per_point: int = 16, seed: int = 0) -> tuple[bool, np.ndarray | None]:
+        """Whether any point sees another part of the surface, and each point's share of rays that do (cached).
+
+        None for the shares when the geometry alone decided (one locally convex piece: nothing sees anything).
+        """
+        a = self.analysis
+        if a is None or a.interreflection is None:
+            inter, share, rays = interreflection_possible(self.mesh, self.obs.points, self.obs.normals,
+                                                          rays_per_point, seed)
+            if a is not None:
+                self.analysis = dataclasses.replace(a, interreflection=inter, sees_surface=share,
+                                                    hemisphere_rays=rays)
+            return inter, share
+        return a.interreflection, a.sees_surface
+
+
+def _surface_pixels(mesh: GridMesh) -> np.ndarray:
+    """Flat pixels of the vertices with a normal, in the order observation_geometry gives its points."""
+    return mesh.vertex_pixel[np.isfinite(mesh.normals).all(axis=1)]
+
+
+def prepare(session: Session, prune: bool = True, lamps: Sequence[int] | None = None,
+            hemisphere: bool = False) -> Prepared:
+    """Load captures, build the grid mesh, the observation geometry and the scene analysis of the lamps.
+
+    lamps defaults to the captured, not held-out lamps. With prune, what the scene does not need is left out
+    and listed in `skipped` with the time it saves: shadow rays on a surface without a concave vertex, and
+    lamps that add no coverage (no finite, unclipped, lit value at any point). hemisphere casts the rays that
+    decide whether any surface sees another (needed by the interreflection methods only).
+    """
+    wall: dict[str, float] = {}
+    rig = session.rig
+    t0 = time.perf_counter()
+    held = set(session.held_out)
+    if lamps is None:
+        lamps = [p for p in session.captured_lamps() if p not in held]
+        missing = [p for p in session.plan if p not in session.captured_lamps()]
+        if missing:
+            names = ", ".join(f"captures/lamp_{p:03d}.exr" for p in missing)
+            raise PipelineError(f"session {session.path}: planned captures missing: {names}")
+    lamps = list(lamps)
+    if not lamps:
+        raise PipelineError(f"session {session.path}: no captures to estimate from")
+    rng = session.read_range()
+    captures = [session.read_capture(p) for p in lamps]
+    wall["load"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mesh = range_to_mesh(rng, rig)
+    wall["mesh"] = time.perf_counter() - t0
+    skipped: list[dict] = []
+    px = _surface_pixels(mesh)
+    dropped: list[int] = []
+    if prune:
+        signal = capture_has_signal(np.stack([c.reshape(-1, 3)[px] for c in captures]), rig.sensor)
+        if not signal.all() and signal.any():
+            dropped = [p for p, ok in zip(lamps, signal, strict=True) if not ok]
+            captures = [c for c, ok in zip(captures, signal, strict=True) if ok]
+            lamps = [p for p, ok in zip(lamps, signal, strict=True) if ok]
+    t0 = time.perf_counter()
+    obs = observation_geometry(mesh, rig, lamps=np.asarray(lamps), shadows=None if prune else True)
+    wall["observation_geometry"] = time.perf_counter() - t0
+    images = np.stack([c.reshape(-1, 3)[obs.pixels] for c in captures]).astype(np.float64)
+    per_lamp = wall["observation_geometry"] / len(lamps)
+    if prune:
+        usable = usable_for_coverage(obs, images, rig.sensor)
+        lit = usable.any(axis=1)
+        if not lit.all() and lit.any():
+            dropped += [int(p) for p in obs.lamps[~lit]]
+            obs, images = select_lamps(obs, np.nonzero(lit)[0]), images[lit]
+    if dropped:
+        skipped.append({"stage": "lamps " + ",".join(map(str, dropped)),
+                        "why": "no point has a finite, unclipped, lit (unshadowed) observation under them, so they "
+                        "add no coverage and weigh nothing in any fit",
+                        "saved_s": round(per_lamp * len(dropped), 4),
+                        "saved_how": "their share of the observation geometry (measured per lamp on the kept ones); "
+                        "the method stages scale with the number of captures too"})
+    if obs.shadows_skipped:
+        skipped.append({"stage": "shadow rays", "why": "the surface has no concave vertex, so no point can "
+                        "shadow another",
+                        "saved_s": round(shadow_rays_seconds(mesh, obs, rig), 4),
+                        "saved_how": "timed samples: Embree scenes over 5% and 10% of the faces, 5% and 10% of "
+                        f"the {int(((obs.cos_v[None] > 0) & (obs.cos_d > 0)).sum())} rays, extrapolated "
+                        "linearly"})
+    t0 = time.perf_counter()
+    analysis = analyse_scene(mesh, obs, images, rig.sensor, hemisphere=hemisphere)
+    wall["scene_analysis"] = time.perf_counter() - t0
+    return Prepared(session, mesh, obs, images, valid_range(rng, rig), wall, skipped, analysis, prune,
+                    tuple(dropped))
+
+
+def to_maps(prep: Prepared, values: np.ndarray, fill_value: float = np.nan) -> np.ndarray:
+    """Scatter per-point values [N, K] onto the image grid [R, C, K]."""
+    r, c = prep.surface.shape
+    out = np.full((r * c, values.shape[1]), fill_value)
+    out[prep.obs.pixels] = values
+    return out.reshape(r, c, values.shape[1])
+
+
+def state_map(prep: Prepared, state: np.ndarray) -> np.ndarray:
+    """Per-point states [N] onto the grid [R, C]; surface pixels without a point are NOT_ESTIMABLE."""
+    r, c = prep.surface.shape
+    out = np.where(prep.surface.reshape(-1), NOT_ESTIMABLE, NO_SURFACE).astype(np.uint32)
+    out[prep.obs.pixels] = state
+    return out.reshape(r, c)
+
+
+def at_points(prep: Prepared, maps: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Parameter maps sampled at the surface points: rho_d [N,3], rho_s [N,3], sigma [N]."""
+    px = prep.obs.pixels
+    return (maps["rho_d"].reshape(-1, 3)[px], maps["rho_s"].reshape(-1, 3)[px], maps["sigma"].reshape(-1)[px])
+
+
+def captured_radiance(prep: Prepared) -> tuple[np.ndarray, np.ndarray]:
+    """The captures as radiance [P, N, 3] (0 where not finite) and the pixels usable for image errors [P, N]:
+    finite and unclipped."""
+    sensor = prep.session.rig.sensor
+    finite = np.isfinite(prep.images).all(-1)
+    usable = finite & (np.where(finite[..., None], prep.images, 0.0) < sensor.saturation * (1 - 1e-6)).all(-1)
+    return np.where(np.isfinite(prep.images), prep.images, 0.0) / sensor.gain, usable
+
+
+def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray, diffuse: np.ndarray,
+                  specular: np.ndarray, notes: np.ndarray, window: int, sigma_default: float,
+                  ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-point estimates and states -> filled parameter maps (3.2) and the packed flags."""
+    rho_d_map, d_new = fill(to_maps(prep, rho_d), state_map(prep, diffuse), prep.surface, window, 0.0)
+    spec = np.concatenate([rho_s, sigma[:, None]], axis=1)
+    spec_f, s_new = fill(to_maps(prep, spec), state_map(prep, specular), prep.surface, window,
+                         np.array([0, 0, 0, sigma_default]))
+    note_map = np.zeros(prep.surface.size, np.uint32)
+    note_map[prep.obs.pixels] = notes
+    flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
+    return {"rho_d": rho_d_map, "rho_s": spec_f[..., :3], "sigma": spec_f[..., 3]}, flags
+
+
+def coverage(flags: np.ndarray) -> dict:
+    """Share of surface pixels in each overall state."""
+    st = overall_state(flags)
+    n = max(1, int((st != NO_SURFACE).sum()))
+    return {name: float((st == v).sum() / n) for name, v in (
+        ("estimated", ESTIMATED), ("window_filled", WINDOW_FILLED),
+        ("column_interpolated", COLUMN_INTERPOLATED), ("not_estimable", NOT_ESTIMABLE))}
+
+
+@dataclass
+class MethodOutput:
+    """A method's result: filled maps, flags, the captures re-rendered from it, stage times, own report fields."""
+
+    maps: dict[str, np.ndarray]
+    flags: np.ndarray
+    predicted: np.ndarray          # [P, N, 3] radiance of every capture re-rendered from the estimate
+    wall_s: dict[str, float]
+    report: dict

@@ -1,0 +1,1 @@
+"""The recorded session: its directory format, EXR images, atomic writes, publishing results."""

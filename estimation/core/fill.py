@@ -1,0 +1,53 @@
+"""Filling points with too few observations (seed paper 3.2): W x W window mean, then along the column."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import uniform_filter
+
+from estimation.core.states import COLUMN_INTERPOLATED, ESTIMATED, NO_SURFACE, NOT_ESTIMABLE, WINDOW_FILLED
+
+
+def window_mean(values: np.ndarray, source: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of `values` [R, C, K] over the source pixels of each W x W window (wrapping in phi); and where any."""
+    m = source.astype(np.float64)
+    v = np.where(source[..., None], values, 0.0)
+    size = (window, window)
+    count = uniform_filter(m, size=size, mode=("nearest", "wrap"))
+    sums = np.stack([uniform_filter(v[..., k], size=size, mode=("nearest", "wrap")) for k in range(v.shape[-1])], -1)
+    has = count > 0.5 / window**2
+    return np.where(has[..., None], sums / np.where(has, count, 1.0)[..., None], 0.0), has
+
+
+def column_interpolate(values: np.ndarray, source: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation along each image column from source pixels to target pixels; and which got a value."""
+    out = values.copy()
+    done = np.zeros_like(targets)
+    rows = np.arange(values.shape[0])
+    for j in np.nonzero((targets & ~source).any(axis=0) & source.any(axis=0))[0]:
+        src, tgt = source[:, j], targets[:, j] & ~source[:, j]
+        for k in range(values.shape[-1]):
+            out[tgt, j, k] = np.interp(rows[tgt], rows[src], values[src, j, k])
+        done[tgt, j] = True
+    return out, done
+
+
+def fill(values: np.ndarray, state: np.ndarray, surface: np.ndarray, window: int,
+         placeholder: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Fill surface pixels whose state is not ESTIMATED; returns values [R, C, K] and the new states [R, C]."""
+    est = (state == ESTIMATED) & surface
+    need = surface & ~est
+    out = np.where(est[..., None], values, 0.0)
+    new_state = np.where(surface, np.where(est, ESTIMATED, NOT_ESTIMABLE), NO_SURFACE).astype(np.uint32)
+    if need.any() and est.any():
+        mean, has = window_mean(out, est, window)
+        win = need & has
+        out[win] = mean[win]
+        new_state[win] = WINDOW_FILLED
+        src = est | win
+        out, col = column_interpolate(out, src, need & ~win)
+        new_state[col & need & ~win] = COLUMN_INTERPOLATED
+    rest = new_state == NOT_ESTIMABLE
+    out[rest] = placeholder
+    out[~surface] = np.nan
+    return out, new_state

@@ -1,0 +1,301 @@
+"""Acquisition over the simulated lab (real pty, real loopback Modbus): sessions, faults, stuck relays, abort."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from labkit import lamps_on_the_wire, quick_lab_config, quick_sim_config
+
+from app.acquisition.devices import LabDevices
+from app.acquisition.events import AcquisitionEvent, Stage
+from app.acquisition.run import AcquisitionAborted, AcquisitionError, AcquisitionResult, acquire
+from app.acquisition.simulate import SimOptions, simulate_session
+from app.acquisition.turntable import SimTurntable
+from app.configs import rig_for
+from app.session.store import Session
+from drivers.errors import ReadbackMismatch
+from sim.lab import SimLab
+from sim.relay_board import Trigger
+
+SCENE, SIZE, SEED = "sphere", 32, 3
+OPTIONS = SimOptions(spp=1, bounces=0, noise="default", seed=SEED)
+
+
+@dataclass
+class Bench:
+    """A running lab with connected devices and a fresh session to acquire into."""
+
+    lab: SimLab
+    devices: LabDevices
+    session: Session
+    turntable: SimTurntable
+
+    def acquire(self, **kw: object) -> AcquisitionResult:
+        """acquire() into the bench's session."""
+        return acquire(self.session, self.devices, **kw)
+
+    def events(self) -> list[str]:
+        """The session log's event names."""
+        return [r["event"] for r in self.session.read_log()]
+
+
+def _session(path: Path) -> tuple[Session, SimTurntable]:
+    """A new sphere session and its turntable."""
+    rig = rig_for(None, SIZE, SIZE)
+    return Session.create(path, rig, SCENE, scene=SCENE, seed=SEED), SimTurntable(SCENE, rig, OPTIONS)
+
+
+@pytest.fixture
+def make_bench(tmp_path: Path) -> Iterator[Callable[..., Bench]]:
+    """Start a lab (optionally with a texture hook wrapper and config changes), connect, new session."""
+    stack: list[tuple[SimLab, LabDevices]] = []
+
+    def make(wrap: Callable | None = None, **sim: object) -> Bench:
+        session, turntable = _session(tmp_path / "session")
+        config = quick_sim_config(tmp_path)
+        for key, value in sim.items():
+            setattr(config, key, value)
+        texture = wrap(turntable.texture) if wrap else turntable.texture
+        lab = SimLab(config, turntable.range_image, texture)
+        try:
+            devices = LabDevices.connect(quick_lab_config(lab))
+        except BaseException:
+            lab.stop()
+            raise
+        stack.append((lab, devices))
+        return Bench(lab, devices, session, turntable)
+
+    yield make
+    for lab, devices in stack:
+        try:
+            devices.close()
+        except Exception:
+            pass
+        lab.stop()
+
+
+@pytest.fixture
+def bench(make_bench: Callable[..., Bench]) -> Bench:
+    """A plain bench."""
+    return make_bench()
+
+
+def test_full_session_plans_captures_and_matches_a_direct_simulation(bench: Bench, tmp_path: Path) -> None:
+    result = bench.acquire()
+    session = Session.open(bench.session.path, verify=True)
+    assert session.plan and session.captured_lamps() == sorted(session.plan) == sorted(result.captured)
+    direct = simulate_session(tmp_path / "direct", SCENE, session.plan, session.rig, OPTIONS)
+    for lamp in session.plan:
+        assert session.capture_entry(lamp)["sha256"] == direct.capture_entry(lamp)["sha256"]
+    assert lamps_on_the_wire(bench.lab) == []
+
+
+def test_every_step_is_logged_in_order(bench: Bench) -> None:
+    bench.acquire()
+    names = bench.events()
+    n = len(bench.session.plan)
+    assert names[:4] == ["session_created", "acquisition_started", "range_scanned", "plan"]
+    assert names[-1] == "acquisition_finished"
+    per_lamp = ["lamp_on", "texture_scanned", "capture_stored", "lamp_off"]
+    assert [e for e in names if e in per_lamp] == per_lamp * n
+
+
+def test_events_report_stage_lamp_k_of_n_and_scan_progress(bench: Bench) -> None:
+    seen: list[AcquisitionEvent] = []
+    bench.acquire(events=seen.append)
+    stages = list(dict.fromkeys(e.stage for e in seen))
+    assert stages == [Stage.CONNECT, Stage.RANGE, Stage.PLAN, Stage.CAPTURE, Stage.DONE]
+    stored = [e for e in seen if e.stage == Stage.CAPTURE and e.message.endswith("stored")]
+    n = len(bench.session.plan)
+    assert [(e.k, e.n, e.lamp) for e in stored] == [(k + 1, n, p) for k, p in enumerate(bench.session.plan)]
+    assert any(e.percent == 100 for e in seen if e.stage == Stage.CAPTURE)
+    assert all(a.seconds <= b.seconds for a, b in zip(seen, seen[1:], strict=False))
+
+
+def test_second_acquire_on_a_finished_session_captures_nothing(bench: Bench) -> None:
+    first = bench.acquire()
+    before = {p: bench.session.capture_entry(p) for p in first.captured}
+    again = bench.acquire()
+    assert again.captured == [] and sorted(again.reused) == sorted(first.captured) and again.range_reused
+    assert {p: bench.session.capture_entry(p) for p in first.captured} == before
+
+
+# ------------------------------------------------------------------ faults
+
+def _dig(name: str, **trigger: object) -> Callable[[SimLab], None]:
+    """Inject a digitizer fault."""
+    return lambda lab: setattr(lab.digitizer.faults, name, Trigger(**trigger))
+
+
+def _relay(name: str, code: int = 4, **trigger: object) -> Callable[[SimLab], None]:
+    """Inject a relay-board fault (exception faults answer with Modbus exception `code`)."""
+    def inject(lab: SimLab) -> None:
+        lab.relay_board.faults.exception_code = code
+        setattr(lab.relay_board.faults, name, Trigger(**trigger))
+    return inject
+
+
+def _stick_off(lab: SimLab) -> None:
+    """Weld the relay of the sphere's first planned lamp open."""
+    lab.relay_board.stick(5, False)
+
+
+SURVIVED = {
+    "digitizer reply dropped": _dig("drop_reply", times=1, match="DONE"),
+    "digitizer reply delayed past timeout": _dig("delay_reply", times=1, match="SCAN"),
+    "digitizer reply corrupted": _dig("corrupt_reply", times=1, match="PROG"),
+    "digitizer command corrupted": _dig("corrupt_command", times=1, match="SCAN"),
+    "digitizer busy": _dig("busy", times=1, match="SCAN"),
+    "digitizer hardware fault once": _dig("hardware_fault", times=1, match="TEXTURE"),
+    "drop folder file late": _dig("file_late", times=1, match="TEXTURE"),
+    "drop folder file truncated": _dig("file_truncated", times=1, match="TEXTURE"),
+    "modbus busy exception": _relay("exception", code=6, times=1, match="write"),
+    "modbus device failure once": _relay("exception", times=1, match="write"),
+    "modbus reply delayed past timeout": _relay("delay_reply", times=1, match="write"),
+    "modbus reply dropped": _relay("drop_reply", times=1, match="read"),
+    "modbus connection dropped after n operations": _relay("drop_connection", times=1, after=3),
+}
+
+FAILED = {
+    "digitizer disconnect mid-scan": (_dig("disconnect_mid_scan", times=1, match="TEXTURE"), "digitizer"),
+    "digitizer hardware fault every time": (_dig("hardware_fault", times=-1, match="TEXTURE"), "digitizer"),
+    "drop folder file never arrives": (_dig("file_late", times=-1, match="TEXTURE"), "digitizer"),
+    "modbus device failure every time": (_relay("exception", times=-1, match="write"), "lamp bank"),
+    "modbus busy every time": (_relay("exception", code=6, times=-1, match="write"), "lamp bank"),
+    "relay stuck off": (_stick_off, "lamp bank"),
+}
+
+
+WAITED_FOR = {"drop folder file late"}  # nothing to retry: the driver waits for the file within image_timeout
+
+
+@pytest.mark.parametrize("name", SURVIVED)
+def test_injected_fault_is_survived_completed_and_logged(make_bench: Callable[..., Bench], name: str) -> None:
+    inject = SURVIVED[name]
+    bench = make_bench()
+    bench.lab.digitizer.faults.delay_seconds = 0.5
+    bench.lab.digitizer.faults.file_delay = 0.3
+    bench.lab.relay_board.faults.delay_seconds = 0.5
+    inject(bench.lab)
+    result = bench.acquire()
+    assert sorted(result.captured) == sorted(bench.session.plan)
+    assert Session.open(bench.session.path, verify=True).pending_lamps() == []
+    assert lamps_on_the_wire(bench.lab) == []
+    assert {"driver", "capture_retry"} & set(bench.events()) or name in WAITED_FOR
+
+
+@pytest.mark.parametrize(("inject", "device"), FAILED.values(), ids=FAILED.keys())
+def test_injected_fault_is_an_error_naming_device_and_step_with_lamps_off(
+        make_bench: Callable[..., Bench], inject: Callable[[SimLab], None], device: str) -> None:
+    bench = make_bench()
+    bench.lab.digitizer.faults.file_delay = 3.0
+    inject(bench.lab)
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire()
+    assert err.value.device.startswith(device) and err.value.step.startswith("capture lamp 5 (1 of ")
+    assert str(err.value).startswith(f"{device} (")
+    assert lamps_on_the_wire(bench.lab) == [] and bench.session.captured_lamps() == []
+    assert bench.events()[-1] == "acquisition_failed"
+
+
+# ------------------------------------------------------------------ stuck relays and dark lamps
+
+def test_relay_stuck_on_at_connect_is_refused_by_read_back(tmp_path: Path) -> None:
+    config = quick_sim_config(tmp_path)
+    config.relay_faults.stuck_on = {17}
+    with SimLab(config) as lab, pytest.raises(ReadbackMismatch) as err:
+        LabDevices.connect(quick_lab_config(lab))
+    assert err.value.lamp == 17 and err.value.step == "connect: all off"
+
+
+def test_relay_welding_on_mid_session_is_detected_and_not_captured(bench: Bench) -> None:
+    def weld(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.k == 1 and event.message.endswith("stored"):
+            bench.lab.relay_board.stick(40, True)
+
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire(events=weld)
+    assert "lamp 40 (unit 2 coil 10) reads on" in str(err.value)
+    assert bench.session.captured_lamps() == [bench.session.plan[0]]
+    bench.lab.relay_board.stick(40, None)
+    assert lamps_on_the_wire(bench.lab) == [40]  # welded: only the weld stays on
+
+
+def test_second_lamp_switched_on_during_the_scan_is_caught_and_the_image_retaken(bench: Bench,
+                                                                               tmp_path: Path) -> None:
+    def intrude(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.percent == 0 and event.k == 0 and not intrude.done:
+            intrude.done = True
+            bench.lab.lamp_state.set_lamp(33, True)
+
+    intrude.done = False
+    bench.acquire(events=intrude)
+    retry = next(r for r in bench.session.read_log() if r["event"] == "capture_retry")
+    assert "read back after the texture scan" in retry["error"] and "lamp 33" in retry["error"]
+    first = bench.session.plan[0]
+    direct = simulate_session(tmp_path / "direct", SCENE, [first], bench.session.rig, OPTIONS)
+    assert bench.session.capture_entry(first)["sha256"] == direct.capture_entry(first)["sha256"]
+
+
+def test_lamp_that_does_not_light_is_caught_by_the_image_check(make_bench: Callable[..., Bench]) -> None:
+    def blown(texture: Callable) -> Callable:
+        return lambda lamps: texture(lamps) * (0.0 if 5 in lamps else 1.0)
+
+    bench = make_bench(wrap=blown)
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire()
+    assert err.value.device.startswith("digitizer") and "check image" in err.value.step
+    assert "black" in err.value.detail and bench.session.captured_lamps() == []
+
+
+def test_image_of_the_wrong_size_is_refused(make_bench: Callable[..., Bench]) -> None:
+    bench = make_bench(wrap=lambda texture: lambda lamps: np.ones((SIZE, SIZE + 1, 3), np.float32))
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire()
+    assert f"({SIZE}, {SIZE + 1}, 3)" in err.value.detail and bench.session.captured_lamps() == []
+
+
+# ------------------------------------------------------------------ abort
+
+def test_abort_flag_between_captures_leaves_lamps_off_and_resumes(bench: Bench) -> None:
+    abort = threading.Event()
+
+    def stop_after_first(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.k == 1:
+            abort.set()
+
+    with pytest.raises(AcquisitionAborted):
+        bench.acquire(events=stop_after_first, abort=abort)
+    assert lamps_on_the_wire(bench.lab) == [] and bench.events()[-1] == "acquisition_aborted"
+    assert Session.open(bench.session.path, verify=True).captured_lamps() == [bench.session.plan[0]]
+    rest = bench.acquire()
+    assert rest.reused == [bench.session.plan[0]] and rest.captured == bench.session.plan[1:]
+
+
+def test_abort_flag_mid_scan_stops_the_scan_and_stores_nothing(bench: Bench) -> None:
+    abort = threading.Event()
+
+    def stop_while_turning(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.percent == 50:
+            abort.set()
+
+    with pytest.raises(AcquisitionAborted):
+        bench.acquire(events=stop_while_turning, abort=abort)
+    assert "ABORT" in bench.lab.digitizer.commands
+    assert bench.session.captured_lamps() == [] and lamps_on_the_wire(bench.lab) == []
+
+
+def test_ctrl_c_during_a_scan_leaves_lamps_off_and_is_logged(bench: Bench) -> None:
+    def interrupt(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.percent == 50:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        bench.acquire(events=interrupt)
+    assert lamps_on_the_wire(bench.lab) == [] and bench.events()[-1] == "acquisition_aborted"
+    assert bench.session.captured_lamps() == []

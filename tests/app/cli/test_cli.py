@@ -1,0 +1,96 @@
+"""The refscan command line: simulate, info, demo, and one-line errors for bad input."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from app.cli.main import main
+from app.session.store import Session
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def digest(path):
+    return {p.relative_to(path): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(path.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.fixture
+def small_session(tmp_path, capsys):
+    out = tmp_path / "s"
+    code, _, _ = run(capsys, "simulate", "--scene", "sphere", "--lamps", "5,29", "--out", str(out),
+                     "--rows", "24", "--cols", "24", "--bounces", "0", "--noise", "none")
+    assert code == 0
+    return out
+
+
+def test_simulate_writes_a_session_with_truth(small_session):
+    s = Session.open(small_session)
+    assert s.captured_lamps() == [5, 29] and s.read_truth() is not None
+    assert s.read_capture(5).shape == (24, 24, 3)
+
+
+def test_info_json_lists_what_the_session_holds(small_session, capsys):
+    code, out, _ = run(capsys, "info", str(small_session), "--json")
+    info = json.loads(out)
+    assert code == 0 and info["captured"] == [5, 29] and info["truth"] is True and info["size"] == [24, 24]
+
+
+def test_unknown_scene_is_a_one_line_error(tmp_path, capsys):
+    code, _, err = run(capsys, "simulate", "--scene", "teapot", "--out", str(tmp_path / "x"))
+    assert code == 2 and "unknown scene 'teapot'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+
+
+def test_malformed_rig_config_names_the_key(tmp_path, capsys):
+    rig = tmp_path / "rig.toml"
+    rig.write_text("[lamps]\npitch = -1.0\n")
+    code, _, err = run(capsys, "simulate", "--scene", "sphere", "--rig", str(rig), "--out", str(tmp_path / "x"))
+    assert code == 2 and "lamps.pitch" in err and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_refuses_to_overwrite_a_recorded_session(small_session, capsys):
+    before = digest(small_session)
+    code, _, err = run(capsys, "simulate", "--scene", "vase", "--lamps", "0", "--out", str(small_session),
+                       "--rows", "24", "--cols", "24")
+    assert code == 2 and "already exists" in err
+    assert digest(small_session) == before
+
+
+def test_missing_capture_is_named(small_session, capsys):
+    (small_session / "captures" / "lamp_029.exr").unlink()
+    code, _, err = run(capsys, "info", str(small_session))
+    assert code == 2 and "lamp_029.exr" in err and "missing" in err
+
+
+def test_wrong_image_size_is_named(small_session, capsys):
+    from app.session.exr import write_exr
+    write_exr(small_session / "captures" / "lamp_005.exr", {"RGB": np.zeros((12, 12, 3), np.float32)})
+    code, _, err = run(capsys, "info", str(small_session))
+    assert code == 2 and "lamp_005.exr" in err and "(12, 12, 3)" in err
+
+
+def test_nan_filled_range_image_is_an_error(small_session, capsys):
+    from app.session.exr import write_exr
+    write_exr(small_session / "range.exr", {"r": np.full((24, 24), np.nan, np.float32)})
+    code, _, err = run(capsys, "info", str(small_session))
+    assert code == 2 and "range.exr" in err
+
+
+def test_bad_lamp_list_is_a_one_line_error(tmp_path, capsys):
+    code, _, err = run(capsys, "simulate", "--scene", "sphere", "--lamps", "3,99", "--out", str(tmp_path / "x"))
+    assert code == 2 and "--lamps" in err
+
+
+def test_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for cmd in ("simulate", "info", "estimate", "plan", "demo", "bench"):
+        assert cmd in out

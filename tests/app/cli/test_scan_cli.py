@@ -1,0 +1,207 @@
+"""`refscan scan` and `refscan sim-lab` as processes: kill -9 and --resume, bad input, a separately running lab."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from labkit import CONFIGS, quick_lab_toml, with_line
+
+from app.cli.main import main
+from app.session.store import Session
+
+ROOT = Path(__file__).resolve().parents[3]
+SCAN_ARGS = ["--scene", "vase", "--rows", "32", "--cols", "32", "--seed", "7", "--spp", "2", "--bounces", "1",
+             "--held-out", "29"]
+KILL_POINTS = [("range_scanned", 1), ("lamp_on", 2), ("capture_stored", 4)]
+
+
+def refscan(*args: object) -> list[str]:
+    """The command line of one refscan run in a fresh interpreter."""
+    return [sys.executable, "-m", "app.cli.main", *map(str, args)]
+
+
+def run_to_end(*args: object) -> subprocess.CompletedProcess:
+    """Run refscan to completion, failing the test on a non-zero exit."""
+    done = subprocess.run(refscan(*args), capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    return done
+
+
+def digests(session: Path) -> dict[str, str]:
+    """sha256 of the range image and of every capture file."""
+    files = [session / "range.exr", *sorted((session / "captures").glob("lamp_*.exr"))]
+    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+
+
+def snapshot(directory: Path) -> dict[str, bytes]:
+    """Every file's bytes under a directory."""
+    return {str(f.relative_to(directory)): f.read_bytes() for f in sorted(directory.rglob("*")) if f.is_file()}
+
+
+def events(log: Path) -> list[dict]:
+    """The complete lines of a log.jsonl that is being written."""
+    if not log.is_file():
+        return []
+    lines = log.read_text().splitlines()
+    out = []
+    for line in lines:
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            break
+    return out
+
+
+def kill_at(args: list[object], log: Path, event: str, count: int) -> None:
+    """Start a scan and SIGKILL it once its log shows `count` `event` lines."""
+    proc = subprocess.Popen(refscan(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        while sum(r["event"] == event for r in events(log)) < count:
+            assert proc.poll() is None, f"the scan ended before its {count}th {event}"
+            assert time.monotonic() < deadline, f"no {count}th {event} within 60 s"
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+
+
+@pytest.fixture(scope="module")
+def lab_toml(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The quick simulated lab as a TOML file."""
+    return quick_lab_toml(tmp_path_factory.mktemp("lab"))
+
+
+@pytest.fixture(scope="module")
+def reference(lab_toml: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted scan with the standard arguments."""
+    out = tmp_path_factory.mktemp("reference") / "session"
+    run_to_end("scan", "--lab", lab_toml, "--out", out, *SCAN_ARGS)
+    return out
+
+
+@pytest.fixture(scope="module", params=KILL_POINTS, ids=[f"{e}-{n}" for e, n in KILL_POINTS])
+def resumed(request: pytest.FixtureRequest, lab_toml: Path,
+            tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[int], list[dict]]:
+    """A scan killed -9 at one point and finished with --resume: (session, lamps done before, resume's log)."""
+    event, count = request.param
+    out = tmp_path_factory.mktemp(f"killed-{event}") / "session"
+    kill_at(["scan", "--lab", lab_toml, "--out", out, *SCAN_ARGS], out / "log.jsonl", event, count)
+    before = Session.open(out, require_range=False)
+    done = [p for p in before.plan + before.held_out if before.verify_capture(p)]
+    n_lines = len(events(out / "log.jsonl"))
+    run_to_end("scan", "--resume", out)
+    return out, done, events(out / "log.jsonl")[n_lines:]
+
+
+def test_resume_after_kill_gives_the_images_of_an_uninterrupted_run(resumed: tuple, reference: Path) -> None:
+    session, _, _ = resumed
+    assert digests(session) == digests(reference)
+    assert Session.open(session, verify=True).pending_lamps() == []
+
+
+def test_resume_after_kill_captures_only_what_was_not_stored(resumed: tuple) -> None:
+    session, done, log = resumed
+    s = Session.open(session)
+    stored_now = [r["lamp"] for r in log if r["event"] == "capture_stored"]
+    assert stored_now == [p for p in s.plan + s.held_out if p not in done]
+    assert log[-1]["event"] == "acquisition_finished" and log[-1]["reused"] == done
+
+
+# ------------------------------------------------------------------ bad input
+
+
+def test_missing_lab_config_is_one_line_exit_2_and_creates_nothing(tmp_path: Path, capsys) -> None:
+    code = main(["scan", "--lab", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "nope.toml" in err
+    assert not (tmp_path / "s").exists()
+
+
+def test_unknown_key_in_lab_config_is_one_line_exit_2_naming_it(lab_toml: Path, tmp_path: Path, capsys) -> None:
+    bad = with_line(lab_toml, "digitizer", "bogus = 1")
+    code = main(["scan", "--lab", str(bad), "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "digitizer.bogus" in err
+    assert not (tmp_path / "s").exists()
+
+
+def test_bad_acquisition_key_on_resume_leaves_the_recorded_session_untouched(
+        lab_toml: Path, reference: Path, tmp_path: Path, capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    before = snapshot(copy)
+    bad = with_line(lab_toml, "acquisition", "dark_level = 0.1")
+    code = main(["scan", "--resume", str(copy), "--lab", str(bad)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "acquisition.dark_level" in err
+    assert snapshot(copy) == before
+
+
+def test_new_scan_into_a_recorded_session_is_refused_and_overwrites_nothing(
+        lab_toml: Path, reference: Path, tmp_path: Path, capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    before = snapshot(copy)
+    code = main(["scan", "--lab", str(lab_toml), "--out", str(copy)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "--resume" in err
+    assert snapshot(copy) == before
+
+
+def test_resume_with_a_different_seed_is_refused(reference: Path, tmp_path: Path, capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    code = main(["scan", "--resume", str(copy), "--seed", "8"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--seed 8 differs from the session's recorded 7" in err
+
+
+def test_scene_with_a_real_lab_is_refused(tmp_path: Path, capsys) -> None:
+    code = main(["scan", "--lab", str(CONFIGS / "lab-example.toml"), "--scene", "vase", "--out", str(tmp_path / "s")])
+    assert code == 2 and "--scene only applies to a simulated lab" in capsys.readouterr().err
+
+
+def test_real_lab_without_its_hardware_fails_naming_the_port_and_records_nothing(tmp_path: Path, capsys) -> None:
+    port = tmp_path / "ttyUSB9"
+    lab = tmp_path / "lab.toml"
+    lab.write_text((CONFIGS / "lab-example.toml").read_text().replace('"/dev/ttyUSB0"', f'"{port}"', 1))
+    code = main(["scan", "--lab", str(lab), "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 1 and f"digitizer ({port}): connect: open port" in err
+    assert not (tmp_path / "s").exists()
+
+
+# ------------------------------------------------------------------ refscan sim-lab
+
+
+def test_sim_lab_serves_a_scan_from_another_process_until_ctrl_c(lab_toml: Path, tmp_path: Path) -> None:
+    proc = subprocess.Popen(refscan("sim-lab", "--config", lab_toml, "--scene", "sphere", "--rows", 32, "--cols", 32),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        lines = []
+        while not lines or not lines[-1].startswith("running"):
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read()
+            lines.append(line.strip())
+        found = dict(line.split(": ", 1) for line in lines if ": " in line)
+        tty, (host, port) = found["digitizer serial port"], found["relay board modbus tcp"].rsplit(":", 1)
+        assert tty.startswith("/dev/") and host == "127.0.0.1"
+        text = lab_toml.read_text().replace('port = ""', f'port = "{tty}"', 1).replace("port = 0", f"port = {port}", 1)
+        lab = tmp_path / "lab-running.toml"
+        lab.write_text(text)
+        run_to_end("scan", "--lab", lab, "--out", tmp_path / "s", "--rows", 32, "--cols", 32)
+        session = Session.open(tmp_path / "s", verify=True)
+        assert session.plan and session.pending_lamps() == []
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        proc.kill()
+        proc.wait()

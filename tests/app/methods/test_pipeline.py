@@ -1,0 +1,163 @@
+"""The estimation pipeline on simulated sessions: method I's accuracy, its interreflection bias, bad sessions."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from app.acquisition.simulate import SimOptions, simulate_session
+from app.cli.main import main
+from app.methods.pipeline import EstimationConfig, PipelineError, estimate_session, parse_methods
+from app.session.store import Session
+from estimation.core.rig import RigConfig
+from estimation.core.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state
+from estimation.local import LocalConfig
+
+RIG = RigConfig(n_rows=96, n_cols=96)
+ALL = list(range(60))
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    """Simulated sessions, shared by the tests of this module (convex scenes need no indirect paths)."""
+    root = tmp_path_factory.mktemp("pipeline")
+    made = {}
+
+    def get(scene, noise, lamps=tuple(ALL), bounces=0, spp=1):
+        key = (scene, noise, lamps, bounces)
+        if key not in made:
+            made[key] = simulate_session(root / f"{scene}-{noise}-{len(lamps)}-{bounces}", scene, list(lamps), RIG,
+                                         SimOptions(spp=spp, bounces=bounces, noise=noise, seed=5))
+        return made[key]
+    return get
+
+
+def run(session, variant):
+    cfg = EstimationConfig(local=LocalConfig(variant=variant))
+    return estimate_session(session, ["local"], cfg)["local"]
+
+
+def rel(report, name):
+    return report["truth_error"]["estimated"][name]["mean_rel"]
+
+
+@pytest.mark.parametrize("scene,variant", [("sphere", "paper"), ("sphere", "robust"), ("vase", "robust")])
+def test_noise_free_convex_scene_errors_within_issue_tolerances(sessions, scene, variant):
+    r = run(sessions(scene, "none"), variant)
+    assert rel(r, "rho_d") < 0.01
+    assert rel(r, "rho_s") < 0.05
+    assert rel(r, "sigma") < 0.05
+
+
+@pytest.mark.parametrize("scene", ["sphere", "vase"])
+def test_noisy_convex_scene_errors_within_issue_tolerances(sessions, scene):
+    r = run(sessions(scene, "default"), "robust")
+    assert rel(r, "rho_d") < 0.03
+    assert rel(r, "rho_s") < 0.15
+    assert rel(r, "sigma") < 0.10
+    assert r["truth_error"]["estimated"]["rho_d"]["n"] > 0.3 * (RIG.n_rows * RIG.n_cols) * 0.5
+
+
+def test_vfold_local_method_overestimates_rho_d_near_the_fold(sessions):
+    s = sessions("vfold", "none", lamps=(17, 29, 41, 5, 53), bounces=3, spp=32)
+    run(s, "robust")
+    est = s.read_results("local")
+    truth = s.read_truth()[0]
+    ratio = est.params["rho_d"].sum(-1) / truth.sum(-1)           # [R, C]
+    ok = diffuse_state(est.flags) == ESTIMATED
+    col = 0                                                        # the column that looks into the fold
+    rows = np.arange(RIG.n_rows)
+    z = (rows + 0.5) / RIG.n_rows * 0.3
+    near = ok[:, col] & (np.abs(z - 0.15) < 0.03)
+    far = ok[:, col] & (np.abs(z - 0.15) > 0.08) & (np.abs(z - 0.15) < 0.11)
+    assert near.sum() >= 5 and far.sum() >= 5
+    bias_near, bias_far = ratio[near, col].mean() - 1, ratio[far, col].mean() - 1
+    assert bias_near > 0.10                    # interreflection counted as albedo near the fold
+    assert bias_near > 2 * bias_far            # and the bias grows towards the fold
+
+
+def test_report_has_stage_times_coverage_and_image_error(sessions):
+    r = run(sessions("sphere", "default"), "paper")
+    for stage in ("load", "mesh", "observation_geometry", "local", "fill", "rerender", "total"):
+        assert r["wall_s"][stage] >= 0
+    assert r["image_error"]["mean"] >= 0 and r["image_error"]["relative_rmse"] < 0.2
+    assert abs(sum(r["coverage"].values()) - 1) < 1e-9
+    assert any(s["stage"] == "shadow rays" for s in r["skipped"])
+
+
+def test_results_written_with_all_channels_and_flags(sessions):
+    s = sessions("sphere", "default")
+    run(s, "robust")
+    res = s.read_results("local")
+    assert set(res.params) >= {"rho_d", "rho_s", "sigma"}
+    st = overall_state(res.flags)
+    surface = np.isfinite(s.read_range())
+    assert (st[~surface] == NO_SURFACE).all() and (st[surface] != NO_SURFACE).all()
+    for k in ("rho_d", "rho_s", "sigma"):
+        assert np.isfinite(res.params[k][surface]).all()
+
+
+def test_missing_capture_is_reported_by_name(sessions, tmp_path):
+    src = sessions("sphere", "none")
+    dst = tmp_path / "broken"
+    shutil.copytree(src.path, dst)
+    (dst / "captures" / "lamp_017.exr").unlink()
+    assert main(["estimate", str(dst)]) == 2
+
+
+def test_missing_capture_message_names_the_file(sessions, tmp_path, capsys):
+    src = sessions("sphere", "none")
+    dst = tmp_path / "broken"
+    shutil.copytree(src.path, dst)
+    (dst / "captures" / "lamp_017.exr").unlink()
+    main(["estimate", str(dst)])
+    err = capsys.readouterr().err.strip()
+    assert "lamp_017.exr" in err and len(err.splitlines()) == 1
+
+
+def test_range_holes_are_flagged_not_crashed_on(sessions, tmp_path):
+    src = sessions("sphere", "default")
+    dst = tmp_path / "holes"
+    shutil.copytree(src.path, dst)
+    s = Session.open(dst)
+    r = s.read_range()
+    r[40:44, 10:20] = np.nan
+    r[60, 30] = 0.149  # a spike
+    s.write_range(r)
+    rep = run(Session.open(dst), "paper")
+    res = Session.open(dst).read_results("local")
+    assert (overall_state(res.flags)[40:44, 10:20] == NO_SURFACE).all()
+    assert np.isfinite(res.params["rho_d"][np.isfinite(r)]).all()
+    assert rep["coverage"]["estimated"] >= 0
+
+
+def test_cli_estimate_json_prints_the_report(sessions, capsys):
+    s = sessions("sphere", "default")
+    assert main(["estimate", str(s.path), "--methods", "I", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["local"]["method"] == "local" and "wall_s" in out["local"]
+
+
+def test_unavailable_and_unknown_methods_are_clear_errors(monkeypatch):
+    from app.methods import pipeline
+    monkeypatch.delitem(pipeline.METHODS, "photon")
+    with pytest.raises(PipelineError, match="not available"):
+        parse_methods("local,photon")
+    with pytest.raises(PipelineError, match="unknown method"):
+        parse_methods("magic")
+    assert parse_methods("I,local") == ["local"]
+
+
+def test_default_estimation_config_file_equals_the_dataclass_defaults():
+    from app.methods.pipeline import load_estimation_config
+    assert load_estimation_config().local == LocalConfig()
+
+
+def test_bad_local_config_value_names_the_key(tmp_path):
+    from app.methods.pipeline import load_estimation_config
+    from estimation.local import LocalConfigError
+    path = tmp_path / "est.toml"
+    path.write_text("[local]\nwindow = 4\n")
+    with pytest.raises(LocalConfigError, match="local.window"):
+        load_estimation_config(path)

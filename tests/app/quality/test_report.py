@@ -1,0 +1,80 @@
+"""`refscan report`: report.md and its figures, held-out lamps, and recorded data left untouched."""
+
+import hashlib
+
+import numpy as np
+import PIL.Image
+import pytest
+
+from app.acquisition.simulate import SimOptions, simulate_session
+from app.cli.main import main
+from app.methods.pipeline import METHODS, estimate_session, estimation_config_from_dict
+from app.quality.report import write_report
+from app.session.store import Session
+from estimation.core.rig import RigConfig
+
+RIG = RigConfig(n_rows=48, n_cols=48)
+FAST = {"photon": {"photons": 20000, "joint_iterations": 3}, "radiosity": {"rays_per_patch": 16}}
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """A duck with two held-out lamps, estimated with every registered method (small knobs)."""
+    s = simulate_session(tmp_path_factory.mktemp("report") / "duck", "duck", [5, 17, 29, 41, 53, 18, 30], RIG,
+                         SimOptions(spp=4, bounces=2, seed=2), held_out=[28, 31])
+    estimate_session(s, list(METHODS), estimation_config_from_dict(FAST), savings=False)
+    return s
+
+
+def digest(root):
+    """sha256 of every file outside the report directory."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and "report" not in p.relative_to(root).parts[:1]}
+
+
+def test_report_has_every_section_and_figure_and_touches_no_recorded_file(session):
+    before = digest(session.path)
+    out = write_report(session.path, cfg=estimation_config_from_dict(FAST))
+    assert digest(session.path) == before
+    md = out.path.read_text()
+    assert out.path.parent == session.path / "report"
+    for section in ("Table 3", "Parameter error against truth.exr", "Held-out lamps", "Wall time per stage",
+                    "Stages left out", "Figures"):
+        assert section in md, section
+    names = {p.name for p in out.figures}
+    assert {"fig_wall_time.png", "fig_error_vs_time.png", "fig_difference.png", "fig_difference_heldout.png",
+            "fig_relit.png"} <= names
+    assert {f"fig_params_{m}.png" for m in METHODS} <= names
+    if "photon" in METHODS:
+        assert "fig_iterations_photon.png" in names
+    for p in out.figures:
+        with PIL.Image.open(p) as im:
+            assert im.format == "PNG" and min(im.size) > 100
+        assert f"]({p.name})" in md
+    assert md.count("Normalis") + md.count("normalis") + md.count("divided by") >= 1
+    assert not any(p.name.startswith(".") for p in out.path.parent.iterdir())       # no temp files left
+
+
+def test_held_out_errors_are_finite_and_scale_invariant_psnr_is_not_worse(session):
+    out = write_report(session.path, cfg=estimation_config_from_dict(FAST))
+    held = out.summary["held_out"]
+    assert set(held) == set(METHODS)
+    for m, h in held.items():
+        assert h["lamps"] == [28, 31]
+        assert 0 < h["relative_rmse"] < 1 and np.isfinite(h["psnr"]) and h["si_psnr"] >= h["psnr"] - 1e-9, m
+        assert h["n"] > 500
+
+
+def test_report_refuses_to_write_into_recorded_data(session, tmp_path, capsys):
+    for bad in (session.path, session.path / "results", session.path / "captures" / "x"):
+        assert main(["report", str(session.path), "--out", str(bad)]) == 2
+        assert "recorded data" in capsys.readouterr().err
+    assert main(["report", str(session.path), "--out", str(tmp_path / "elsewhere")]) == 0
+    assert (tmp_path / "elsewhere" / "report.md").is_file()
+
+
+def test_report_without_results_says_so(tmp_path):
+    s = simulate_session(tmp_path / "bare", "sphere", [29], RigConfig(n_rows=24, n_cols=24),
+                         SimOptions(spp=1, bounces=0))
+    out = write_report(Session.open(s.path).path)
+    assert "No method has results yet" in out.path.read_text() and not out.figures
