@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 from estimation.core.rig import RigConfig, load_rig
 
+# configs/ of the checkout, installed as this package (pyproject.toml's package-dir): the editable install reads
+# the checkout's files, a wheel its own copies.
+DEFAULT_CONFIGS = "app.default_configs"
+
 
 def configs_dir() -> Path:
-    """The configs/ folder of this checkout (installed editable, as the README does)."""
-    return Path(__file__).resolve().parent.parent / "configs"
+    """The folder of the shipped default configs (rig.toml, estimation.toml, lab-sim.toml, lab-example.toml)."""
+    return Path(str(resources.files(DEFAULT_CONFIGS)))
 
 
 def rig_for(path: str | Path | None, n_rows: int | None = None, n_cols: int | None = None) -> RigConfig:

@@ -18,7 +18,7 @@ from app.cli.progress import ProgressBar
 from app.configs import rig_for
 from app.methods.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
 from app.quality import bench, bench_acquire, sweep
-from app.session.store import Session
+from app.session.store import Session, software_version
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
 from sim.scenes import SCENE_NAMES
 
@@ -40,6 +40,7 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     ap = argparse.ArgumentParser(prog="refscan", description="Digitise how real objects reflect light.")
+    ap.add_argument("--version", action="version", version=f"refscan {software_version()}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("simulate", help="render a built-in scene into a new session (with truth.exr)")
