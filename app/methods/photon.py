@@ -123,7 +123,9 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
                               "of the surface: no interreflection, the result is the initial method's", wall, extra)
     t0 = time.perf_counter()
     res = estimate_photon(prep.obs, prep.images, prep.session.rig.sensor, model, params0,
-                          states, cfg, local, prep.surface.shape, started=t_start, say=say)
+                          states, cfg, local, prep.surface.shape, started=t_start,
+                          on_iteration=lambda k, err, _t: say(f"photon {cfg.variant} iteration {k}: relative error "
+                                                              f"{err:.5f}"))
     wall["photon_iterations"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     maps, flags = fill_and_flag(prep, res.rho_d, res.rho_s, res.sigma, res.diffuse_state, res.specular_state,

@@ -617,8 +617,8 @@ def blend(a: Params, b: Params, h: float) -> Params:
 def estimate_photon(
     obs: Observations, images: np.ndarray, sensor: SensorConfig, model: PhotonModel, initial: Params,
     states: tuple[np.ndarray, np.ndarray, np.ndarray], cfg: PhotonConfig, local: LocalConfig, shape: tuple[int, int],
-    clock: Callable[[], float] = time.perf_counter, started: float | None = None,
-    say: Callable[[str], None] = lambda _m: None,
+    *, clock: Callable[[], float] = time.perf_counter, started: float | None = None,
+    on_iteration: Callable[[int, float, float], None] | None = None,
 ) -> PhotonResult:
     """Method III on all surface points from the initial values (per point rho_d, rho_s, sigma).
 
@@ -630,6 +630,7 @@ def estimate_photon(
     (twice at most), else it stops; so that objective never increases, and its last iterate is kept whole (the
     paper variant keeps each point's best iterate).
     started: clock value the elapsed times count from (default: now).
+    on_iteration(k, relative error, elapsed s): called after each iteration (k = 0: the initial values).
     """
     t0 = clock() if started is None else started
     radiance = to_radiance(images, sensor)
@@ -662,7 +663,8 @@ def estimate_photon(
         best_it[better] = k
         iterations.append({"iteration": k, "error": math.sqrt(r.total / total_sq), "eq14": r.total,
                            "chi2": r.total_chi2, "elapsed_s": round(clock() - t0, 4)})
-        say(f"photon {cfg.variant} iteration {k}: relative error {iterations[-1]['error']:.5f}")
+        if on_iteration is not None:
+            on_iteration(k, iterations[-1]["error"], iterations[-1]["elapsed_s"])
 
     record(0, cur)
     # the joint fit's sigma search needs S(sigma) at the nodes only where a lobe can be measured (a usable T_both
@@ -700,8 +702,7 @@ def estimate_photon(
             if trial.total_chi2 <= cur.total_chi2:
                 break
         if trial is None or trial.total_chi2 > cur.total_chi2:
-            say(f"photon joint: no step lowers the weighted eq. 14 at iteration {k}; stopping")
-            break
+            break   # no step lowers the weighted eq. 14: the last iterate stands
         gain = cur.total_chi2 - trial.total_chi2
         cur = trial
         d_state, s_state, notes = dec.diffuse_state, dec.specular_state, base_notes | dec.notes
