@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path, PurePosixPath
 
+import OpenEXR
+
 POLL = 0.02
 
 
@@ -41,8 +43,6 @@ def check_exr(path: Path) -> None:
     with path.open("rb") as fh:
         if fh.read(4) != b"\x76\x2f\x31\x01":
             raise ValueError(f"{path.name} is not an OpenEXR file")
-    import OpenEXR  # lazy: only needed when images are verified
-
     try:
         with OpenEXR.File(str(path)) as exr:
             channels = exr.channels()

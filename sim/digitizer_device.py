@@ -17,6 +17,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+import OpenEXR
 
 from sim.relay_board import LampState, Trigger
 
@@ -400,8 +401,6 @@ class DigitizerDevice:
     def _write_image(self, relative: str, scan: _Scan, image: np.ndarray, lamps: frozenset[int],
                      truncated: bool) -> None:
         """Write the EXR under a temporary name and rename it into place (a truncation fault cuts it first)."""
-        import OpenEXR
-
         final = self.drop_folder / relative
         tmp = final.with_name(f".{final.name}.tmp")
         header = {

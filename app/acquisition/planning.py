@@ -14,6 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from app.configs import configs_dir, rig_for
 from app.session.store import Session
@@ -34,6 +37,8 @@ from estimation.planning.planner import (
     table1_row,
 )
 from estimation.planning.uncertainty import PARAMS, greedy_uncertainty, observation_factors, predicted_sd, sd_image
+from sim.render import Renderer
+from sim.scenes import get_scene
 
 ESTIMATION_CONFIG = "estimation.toml"
 
@@ -78,9 +83,6 @@ def with_choices(cfg: PlannerConfig, planner: str | None, classify: str | None) 
 
 def scene_range(name: str, rig: RigConfig) -> np.ndarray:
     """The simulated range scan of a built-in scene [n_rows, n_cols] (NaN where the ray misses)."""
-    from sim.render import Renderer
-    from sim.scenes import get_scene
-
     return Renderer(get_scene(name), rig).range_image()
 
 
@@ -277,23 +279,15 @@ def png_path(path: str | Path) -> Path:
 
 def plot_coverage(outcome: PlanOutcome, path: str | Path) -> Path:
     """Fig. 8: estimable points (% of surface pixels) against the number of selected lamps, PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     path = png_path(path)
-    fig = plt.figure(figsize=(13 if outcome.scores is not None else 9, 4))
+    fig = Figure(figsize=(13 if outcome.scores is not None else 9, 4))
     draw_coverage(fig, outcome)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def draw_coverage(fig, outcome: PlanOutcome) -> None:
     """Draw Fig. 8's coverage curves (and the uncertainty score, if any) into a matplotlib Figure."""
-    from matplotlib.ticker import MaxNLocator
-
     sel, ext, rep = outcome.selection, outcome.extended, outcome.report
     n = max(sel.n_points, 1)
     panels = [("(a) diffuse reflectance rho_d", sel.diffuse, sel.diffuse_all),
@@ -330,16 +324,11 @@ def draw_coverage(fig, outcome: PlanOutcome) -> None:
 
 def plot_sd_map(outcome: PlanOutcome, path: str | Path) -> Path:
     """The operator's map of the predicted standard deviation of rho_d, rho_s and sigma per pixel, PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
-
     path = png_path(path)
     if outcome.sd_map is None:
         raise ValueError("plot: no predicted standard deviation was computed")
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
+    fig = Figure(figsize=(13, 4.2))
+    axes = fig.subplots(1, 3)
     units = {"rho_d": "", "rho_s": "", "sigma": " (rad)"}
     for k, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
         sd = outcome.sd_map[..., k]
@@ -355,7 +344,6 @@ def plot_sd_map(outcome: PlanOutcome, path: str | Path) -> Path:
                  f"({outcome.report['planner']} planner)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

@@ -8,20 +8,18 @@ A session records what it was scanned with ([acquisition] lab, [session] scene a
 
 from __future__ import annotations
 
-import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, TextIO
+from typing import Any
 
 from app.acquisition.devices import LabDevices, LabSpec, load_lab, open_lab
-from app.acquisition.events import AcquisitionEvent, EventSink, Stage
+from app.acquisition.events import EventSink
 from app.acquisition.planning import load_planner_config
 from app.acquisition.run import AcquisitionError, AcquisitionResult, acquire
 from app.acquisition.simulate import SimOptions
 from app.acquisition.turntable import SimTurntable
-from app.cli.progress import ProgressBar
 from app.configs import configs_dir, rig_for
 from app.session.atomic import is_temp_file
 from app.session.store import MANIFEST, TRUTH, Session, SessionError
@@ -188,28 +186,6 @@ def _create(setup: ScanSetup) -> Session:
 def _render_table(options: SimOptions) -> dict:
     """How the simulated digitizer renders: the [render] table and each capture's metadata."""
     return {"spp": options.spp, "bounces": options.bounces, "noise": options.noise}
-
-
-class ProgressView:
-    """Shows acquisition events on stderr: a line per stage, a ProgressBar over the captures."""
-
-    def __init__(self, stream: TextIO | None = None) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.bar: ProgressBar | None = None
-
-    def __call__(self, event: AcquisitionEvent) -> None:
-        """Show one event."""
-        if event.stage == Stage.CAPTURE:
-            if self.bar is None:
-                self.bar = ProgressBar(event.n, "scan", self.stream).__enter__()
-            if event.percent is None or self.bar.tty:
-                self.bar.update(event.k, event.message)
-            return
-        if event.final and self.bar is not None:
-            self.bar.__exit__(None, None, None)
-            self.bar = None
-        if event.percent is None:
-            print(f"scan: {event.message}", file=self.stream, flush=True)
 
 
 def format_summary(session: Session, result: AcquisitionResult) -> str:

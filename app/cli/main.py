@@ -217,7 +217,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else Path("refscan-demo") / time.strftime("%Y%m%d-%H%M%S")
     setup = scan.prepare(scan.ScanRequest(out=out, scene="duck", rows=96, cols=96, seed=1, spp=8, bounces=2,
                                           noise="default", held_out=(28,)))  # lamp 28 checks the estimate
-    session, acquired = scan.run(setup, scan.ProgressView(), scan_seconds=0.1, progress_steps=2)  # a quick turn
+    session, acquired = scan.run(setup, scan_cli.ProgressView(), scan_seconds=0.1, progress_steps=2)  # a quick turn
     if acquired.plan_report is not None:
         print(planning.format_report(acquired.plan_report))
     print(format_info(Session.open(session.path).info()))

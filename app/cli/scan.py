@@ -5,15 +5,40 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TextIO
 
 from app.acquisition import scan
 from app.acquisition.devices import load_lab, run_sim_lab
+from app.acquisition.events import AcquisitionEvent, Stage
 from app.acquisition.run import AcquisitionError
 from app.acquisition.turntable import SimTurntable
+from app.cli.progress import ProgressBar
 from app.configs import configs_dir, rig_for
 from sim.scenes import SCENE_NAMES
 
 EXIT_DEVICE = 1
+
+
+class ProgressView:
+    """Shows acquisition events on stderr: a line per stage, a ProgressBar over the captures."""
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.bar: ProgressBar | None = None
+
+    def __call__(self, event: AcquisitionEvent) -> None:
+        """Show one event."""
+        if event.stage == Stage.CAPTURE:
+            if self.bar is None:
+                self.bar = ProgressBar(event.n, "scan", self.stream).__enter__()
+            if event.percent is None or self.bar.tty:
+                self.bar.update(event.k, event.message)
+            return
+        if event.final and self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar = None
+        if event.percent is None:
+            print(f"scan: {event.message}", file=self.stream, flush=True)
 
 
 def lamp_list(text: str) -> tuple[int, ...]:
@@ -77,7 +102,7 @@ def cmd_scan(a: argparse.Namespace) -> int:
         held_out=lamp_list(a.held_out) if a.held_out is not None else None, planner_config=a.config)
     setup = scan.prepare(request)
     try:
-        session, result = scan.run(setup, scan.ProgressView())
+        session, result = scan.run(setup, ProgressView())
     except AcquisitionError as exc:
         print(f"refscan: scan failed: {exc}", file=sys.stderr)
         print(f"refscan: all lamps are off; continue with: refscan scan --resume {setup.out}", file=sys.stderr)

@@ -6,6 +6,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.figure import Figure
 
@@ -30,8 +31,6 @@ def _image_axes(ax, rig: RigConfig, title: str) -> None:
 
 def _cmap(name: str):
     """A matplotlib colour map whose NaN colour is a light grey (no surface)."""
-    from matplotlib import colormaps
-
     return colormaps[name].with_extremes(bad="#eeeeee")
 
 

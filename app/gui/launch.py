@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import time
 from pathlib import Path
+
+from PySide6.QtCore import QTimer
+from PySide6.QtWidgets import QApplication
+
+from app.gui.main_window import MainWindow
 
 
 def has_display() -> bool:
@@ -15,8 +21,6 @@ def has_display() -> bool:
 
 def _application():
     """The QApplication (made once per process)."""
-    from PySide6.QtWidgets import QApplication
-
     return QApplication.instance() or QApplication([sys.argv[0] if sys.argv else "refscan"])
 
 
@@ -53,8 +57,6 @@ def sweep_light(window, frames: int = 60) -> float | None:
 
 def screenshot(path: str | Path, view: str, session: str | None, lab: str | None) -> int:
     """Open the session (connect to the lab when --lab is given), show one view, grab the window to a PNG."""
-    from app.gui.main_window import MainWindow
-
     if Path(path).suffix.lower() != ".png":
         raise ValueError(f"--screenshot {path}: the file must end in .png")
     app = _application()
@@ -97,8 +99,6 @@ def run(session: str | None = None, lab: str | None = None, shot: str | None = N
         raise ValueError(f"session {session}: no such directory")
     if shot is not None:
         return screenshot(shot, view, session, lab)
-    from app.gui.main_window import MainWindow
-
     app = _application()
     window = MainWindow(lab)
     close_on_signals(window)
@@ -111,9 +111,7 @@ def run(session: str | None = None, lab: str | None = None, shot: str | None = N
 
 def close_on_signals(window) -> None:
     """Ctrl-C and SIGTERM close the window as its close button does (abort, all lamps off, lab closed)."""
-    import signal
 
-    from PySide6.QtCore import QTimer
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: window.close())

@@ -14,10 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.methods.forward import predict, prepared_for, usable_values
+from app.methods.pipeline import FORWARD_MODELS, load_estimation_config
+from app.methods.prepared import at_points, to_maps
 from app.session.store import Session
 from estimation.core.brdf import reflected_radiance
 from estimation.core.observe import lamp_block_geometry, shadow_mask
 from estimation.core.raycast import RayCaster, surface_offset
+from estimation.core.rerender import render_direct
 from estimation.core.rig import RigConfig, view_vectors
 from estimation.core.surface import GridMesh, range_to_mesh
 
@@ -222,18 +226,11 @@ class RigLampRender:
 
 def has_forward_model(method: str) -> bool:
     """True when a method renders interreflections itself (app.methods.pipeline.FORWARD_MODELS)."""
-    from app.methods.pipeline import FORWARD_MODELS
-
     return method in FORWARD_MODELS
 
 
 def render_rig_lamp(session: Session, method: str, lamp: int) -> RigLampRender:
     """Re-render one captured lamp from a method's results with its forward model, as `refscan report` does."""
-    from app.methods.forward import predict, prepared_for, usable_values
-    from app.methods.pipeline import load_estimation_config
-    from app.methods.prepared import at_points, to_maps
-    from estimation.core.rerender import render_direct
-
     if lamp not in session.captured_lamps():
         raise ValueError(f"re-light: lamp {lamp} was not captured in {session.path}")
     prep = prepared_for(session, [lamp])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import resource
@@ -12,10 +13,11 @@ from pathlib import Path
 
 from app.acquisition import planning
 from app.acquisition.simulate import SimOptions, simulate_session
+from app.methods.pipeline import METHODS, estimate_session, load_estimation_config
 from app.session.store import Session
 from estimation.core.rig import RigConfig
 from sim.render import Renderer, RenderSettings
-from sim.scenes import get_scene
+from sim.scenes import SCENE_NAMES, get_scene
 
 # The standard capture: the concave vfold (the case with the most interreflection), the centre lamp.
 SIM_SCENE, SIM_LAMP, SIM_SPP, SIM_BOUNCES = "vfold", 29, 64, 3
@@ -87,8 +89,6 @@ def bench_plan(rig: RigConfig, scenes: tuple[str, ...] | None = None, repeat: in
 
     Convex scenes are also timed with shadow rays forced on, and every scene with the uncertainty planner.
     """
-    from sim.scenes import SCENE_NAMES
-
     rig = rig.with_size(size, size)
     base = planning.load_planner_config()
     paper = planning.with_choices(base, "paper", "paper")
@@ -138,10 +138,6 @@ def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps
     method III at each of these photon counts per lamp, from method II (`photon_counts` in the result); a
     (count, bins) pair also sets column_bins (key "count:bins"; bins None: the config's).
     """
-    import dataclasses
-
-    from app.methods.pipeline import METHODS, estimate_session, load_estimation_config
-
     methods = tuple(methods or METHODS)
     cfg = load_estimation_config()
     cfg = dataclasses.replace(cfg, radiosity=dataclasses.replace(cfg.radiosity, cache=False))

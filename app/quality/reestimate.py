@@ -66,8 +66,8 @@ def run_dask(sessions: Sequence[str], methods: Sequence[str], config: dict, sche
              variant: str | None = None, prune: bool = True,
              progress: Callable[[dict], None] | None = None) -> list[dict]:
     """Re-estimate the sessions on a Dask distributed cluster (scheduler address, or a Client/LocalCluster)."""
-    from distributed import Client
-    from distributed import as_completed as dask_completed
+    from distributed import Client  # lazy: Dask (distributed) only when a cluster is asked for
+    from distributed import as_completed as dask_completed  # lazy: as above
 
     own = not isinstance(scheduler, Client)
     client = Client(scheduler, timeout="20s") if own else scheduler

@@ -10,7 +10,7 @@ import pytest
 from app.acquisition.config import AcquisitionConfig, parse_acquisition_config
 from app.acquisition.events import AcquisitionEvent, Stage
 from app.acquisition.image_check import ImageRejected, check_lit_lamps, check_range, check_texture
-from app.acquisition.scan import ProgressView
+from app.cli.scan import ProgressView
 from drivers.errors import ConfigError
 
 SHAPE = (8, 6)
