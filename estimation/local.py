@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from estimation.core.config_table import check_values, config_from_table
+from estimation.core.config_table import EstimationConfigError, check_values, config_from_table
 from estimation.core.noise import noise_sd
 from estimation.core.observe import T_BOTH, T_DIFF, Observations, select_points
 from estimation.core.rig import SensorConfig
@@ -37,7 +37,7 @@ from estimation.core.states import (
 RHO_D_SLACK = 0.05
 
 
-class LocalConfigError(ValueError):
+class LocalConfigError(EstimationConfigError):
     """A [local] setting in configs/estimation.toml is invalid; the message names the key."""
 
 

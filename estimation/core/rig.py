@@ -10,9 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-
-class ConfigError(ValueError):
-    """A configuration value is missing, of the wrong type or out of range; the message names the key."""
+from estimation.core.config_table import ConfigError as ConfigError  # the base of every config error family
+from estimation.core.config_table import RigConfigError, check_tables, config_from_table, table_fields
 
 
 @dataclass(frozen=True)
@@ -120,66 +119,38 @@ _SECTIONS = {
 }
 
 
+RIG_TABLES = (*dict.fromkeys(_SECTIONS.values()), "sensor")
+
+
 def _check(ok: bool, key: str, value: object, expected: str) -> None:
     if not ok:
-        raise ConfigError(f"rig config: {key} = {value!r} is invalid; expected {expected}")
-
-
-def _typed(key: str, value: object, kind: type) -> object:
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if kind is float and isinstance(value, float) and not math.isfinite(value):
-        raise ConfigError(f"rig config: {key} = {value!r} is invalid; expected a finite number")
-    if not isinstance(value, kind) or isinstance(value, bool):
-        raise ConfigError(f"rig config: {key} = {value!r} is invalid; expected {kind.__name__}")
-    return value
+        raise RigConfigError(f"{key} = {value!r} is invalid; expected {expected}")
 
 
 def rig_from_dict(data: dict) -> RigConfig:
-    """Build a validated RigConfig from the nested tables of rig.toml; unknown keys are errors."""
-    kinds = {f.name: f.type for f in dataclasses.fields(RigConfig)}
+    """Build a validated RigConfig from the nested tables of rig.toml; unknown tables and keys are errors."""
+    check_tables(data, RIG_TABLES, RigConfigError)
     kw: dict = {}
-    known = set(_SECTIONS.values()) | {"sensor"}
-    for section in data:
-        if section not in known:
-            raise ConfigError(f"rig config: unknown section [{section}]")
-        if not isinstance(data[section], dict):
-            raise ConfigError(f"rig config: [{section}] must be a table")
-    for section, table in data.items():
-        if section == "sensor":
-            continue
-        for key, value in table.items():
-            if _SECTIONS.get(key) != section:
-                raise ConfigError(f"rig config: unknown key {section}.{key}")
-            kind = kinds[key]
-            if key == "gains":
-                if not isinstance(value, list):
-                    raise ConfigError(f"rig config: lamps.gains = {value!r} is invalid; expected a list")
-                kw[key] = tuple(_typed(f"lamps.gains[{i}]", v, float) for i, v in enumerate(value))
-            else:
-                kw[key] = _typed(f"{section}.{key}", value, {"int": int, "float": float}[kind])
-    sensor_kw = {}
-    skinds = {f.name: f.type for f in dataclasses.fields(SensorConfig)}
-    for key, value in data.get("sensor", {}).items():
-        if key not in skinds:
-            raise ConfigError(f"rig config: unknown key sensor.{key}")
-        sensor_kw[key] = _typed(f"sensor.{key}", value, {"int": int, "float": float}[skinds[key]])
-    return RigConfig(**kw, sensor=SensorConfig(**sensor_kw))
+    for section in RIG_TABLES[:-1]:
+        only = [name for name, table in _SECTIONS.items() if table == section]
+        kw.update(table_fields(RigConfig, data.get(section, {}), section, RigConfigError, only=only, finite=True))
+    sensor = config_from_table(SensorConfig, data.get("sensor", {}), "sensor", RigConfigError, finite=True)
+    return RigConfig(**kw, sensor=sensor)
 
 
 def load_rig(path: str | Path) -> RigConfig:
-    """Read and validate a rig TOML file (configs/rig.toml)."""
+    """Read and validate a rig TOML file (configs/rig.toml); the app reads it with app.configs.load_config."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"rig config: {path} does not exist") from None
+        raise RigConfigError("does not exist", path) from None
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"rig config: {path} is not valid TOML ({e})") from None
+        raise RigConfigError(f"is not valid TOML ({' '.join(str(e).split())})", path) from None
     try:
         return rig_from_dict(data)
-    except ConfigError as e:
-        raise ConfigError(f"{e} (in {path})") from None
+    except RigConfigError as e:
+        raise e.in_file(path) from None
 
 
 # ---------------------------------------------------------------- geometry (RIG.md "Frame and rotation")

@@ -34,7 +34,7 @@ from functools import partial
 
 import numpy as np
 
-from estimation.core.config_table import check_values, config_from_table
+from estimation.core.config_table import EstimationConfigError, check_values, config_from_table
 from estimation.core.observe import T_BOTH, T_DIFF, Observations
 from estimation.core.rig import SensorConfig
 from estimation.core.states import (
@@ -68,7 +68,7 @@ INITIALS = ("auto", "radiosity", "local")
 LOBE_FILLS = ("median", "row")
 
 
-class PhotonConfigError(ValueError):
+class PhotonConfigError(EstimationConfigError):
     """A [photon] setting in configs/estimation.toml is invalid; the message names the key."""
 
 

@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimation.core.config_table import EstimationConfigError, config_from_table
 from estimation.core.observe import T_BOTH, T_DIFF
-from estimation.core.rig import ConfigError
 from estimation.planning.classify import ModelClassConfig
 from estimation.planning.uncertainty import UncertaintyConfig
 
@@ -313,41 +313,23 @@ _UNC_SPEC = {
 
 
 def _value(key: str, value: object, kind: type, ok, expected: str) -> object:
-    """A checked config value (ints accepted for floats), or ConfigError naming the key."""
+    """A checked config value (ints accepted for floats), or EstimationConfigError naming the key."""
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     good = isinstance(value, kind) and not isinstance(value, bool)
     if good and kind is float:
         good = math.isfinite(value)
     if not good or not ok(value):
-        raise ConfigError(f"estimation config: {key} = {value!r} is invalid; expected {expected}")
+        raise EstimationConfigError(f"{key} = {value!r} is invalid; expected {expected}")
     return value
 
 
 def _check_fields(prefix: str, obj: object, spec: dict) -> None:
-    """Validate the fields of a config dataclass against its spec (ConfigError naming the key)."""
+    """Validate the fields of a config dataclass against its spec (EstimationConfigError naming the key)."""
     for key, (kind, ok, expected) in spec.items():
         _value(f"{prefix}.{key}", getattr(obj, key), kind, ok, expected)
 
 
-def _table(prefix: str, table: object, spec: dict, subtables: tuple[str, ...] = ()) -> dict:
-    """Checked keyword arguments from one TOML table; unknown keys are errors."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"estimation config: [{prefix}] must be a table")
-    out = {}
-    for key, value in table.items():
-        if key in subtables:
-            continue
-        if key not in spec:
-            raise ConfigError(f"estimation config: unknown key {prefix}.{key}")
-        out[key] = _value(f"{prefix}.{key}", value, *spec[key])
-    return out
-
-
 def planner_config_from_dict(data: dict) -> PlannerConfig:
     """PlannerConfig from the parsed configs/estimation.toml; other sections are ignored, [planner] is checked."""
-    table = data.get("planner", {})
-    kw = _table("planner", table, _SPEC, subtables=("model", "uncertainty"))
-    model = ModelClassConfig(**_table("planner.model", table.get("model", {}), _MODEL_SPEC))
-    unc = UncertaintyConfig(**_table("planner.uncertainty", table.get("uncertainty", {}), _UNC_SPEC))
-    return PlannerConfig(**kw, model=model, uncertainty=unc)
+    return config_from_table(PlannerConfig, data.get("planner", {}), "planner", EstimationConfigError, finite=True)

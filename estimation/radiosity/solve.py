@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from estimation.core.config_table import check_values, config_from_table
+from estimation.core.config_table import EstimationConfigError, check_values, config_from_table
 
 # how estimation/radiosity/column_light.py carries light between columns
 PER_COLUMN_MODES = ("none", "rescale", "model")
@@ -27,7 +27,7 @@ LOBE_RHO_D = ("fit", "eq9")
 TINY = 1e-12
 
 
-class RadiosityConfigError(ValueError):
+class RadiosityConfigError(EstimationConfigError):
     """A [radiosity] setting in configs/estimation.toml is invalid; the message names the key."""
 
 
