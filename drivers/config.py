@@ -142,7 +142,7 @@ def parse_lab_config(data: Mapping[str, Any]) -> LabConfig:
 
 def parse_digitizer(table: Mapping[str, Any]) -> DigitizerConfig:
     """Validate a [digitizer] table."""
-    values = _typed_fields(DigitizerConfig, table, "digitizer", skip=())
+    values = table_fields(DigitizerConfig, table, "digitizer")
     cfg = DigitizerConfig(**values)
     _positive(cfg, "digitizer", ("baudrate", "timeout", "home_timeout", "scan_timeout", "progress_timeout"))
     _non_negative(cfg, "digitizer", ("retries", "retry_delay", "image_timeout", "image_settle"))
@@ -158,7 +158,8 @@ def parse_lamp_bank(table: Mapping[str, Any]) -> LampBankConfig:
     profile_name = table.pop("profile", DEFAULT_PROFILE)
     if not isinstance(profile_name, str):
         raise ConfigError("lamp_bank.profile", f"expected a profile name, got {profile_name!r}")
-    values = _typed_fields(LampBankConfig, table, "lamp_bank", skip=("profile",))
+    values = table_fields(LampBankConfig, table, "lamp_bank", skip=("profile",),
+                          others=("profile", "profiles"))
     n_lamps = values.get("n_lamps", N_LAMPS)
     values["profile"] = build_profile(profile_name, profiles, n_lamps)
     cfg = LampBankConfig(**values)
@@ -187,7 +188,7 @@ def build_profile(name: str, extra: Mapping[str, Any], n_lamps: int = N_LAMPS) -
         raise ConfigError(key, "must be a table")
     unknown = set(spec) - {"board_coils", "blocks"}
     if unknown:
-        raise ConfigError(f"{key}.{sorted(unknown)[0]}", "unknown key")
+        raise ConfigError(f"{key}.{sorted(unknown)[0]}", "unknown key; valid keys: board_coils, blocks")
     board_coils = _int(spec.get("board_coils"), f"{key}.board_coils")
     if not 1 <= board_coils <= 2000:
         raise ConfigError(f"{key}.board_coils", f"expected 1..2000, got {board_coils}")
@@ -229,13 +230,17 @@ def _table(data: Mapping[str, Any], name: str, key: str) -> Mapping[str, Any]:
     return table
 
 
-def _typed_fields(cls: type, table: Mapping[str, Any], section: str, skip: tuple[str, ...]) -> dict[str, Any]:
-    """Check keys and types of a table against a dataclass; return constructor kwargs."""
+def table_fields(
+    cls: type, table: Mapping[str, Any], section: str, *, skip: tuple[str, ...] = (), others: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """Check keys and types of a TOML table against a dataclass (the lab configs' one checker); return constructor
+    kwargs. Unknown keys are errors naming section.key and listing the valid keys (the fields not skipped, and
+    `others`, read by the caller); wrong types name the key."""
     types = {f.name: f.type for f in fields(cls) if f.name not in skip}
     out: dict[str, Any] = {}
     for key, value in table.items():
         if key not in types:
-            raise ConfigError(f"{section}.{key}", "unknown key")
+            raise ConfigError(f"{section}.{key}", f"unknown key; valid keys: {', '.join([*types, *others])}")
         out[key] = _coerce(value, types[key], f"{section}.{key}")
     return out
 

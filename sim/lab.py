@@ -118,7 +118,7 @@ def parse_sim_config(data: Mapping[str, Any]) -> SimLabConfig:
               "image_rows": int, "image_cols": int}
     for key in sim:
         if key not in simple:
-            raise LabConfigError(f"config sim.{key}: unknown key")
+            raise LabConfigError(f"config sim.{key}: unknown key; valid keys: {', '.join([*simple, 'faults'])}")
         out[key] = _get(sim, key, simple[key], None, "sim")
     for key in ("scan_seconds", "progress_steps", "image_rows", "image_cols"):
         if key in out and out[key] <= 0:
@@ -129,7 +129,8 @@ def parse_sim_config(data: Mapping[str, Any]) -> SimLabConfig:
                                       "sim.faults.digitizer")
     out["relay_faults"] = _faults(RelayFaults, _table(faults, "relay", "sim.faults.relay"), "sim.faults.relay")
     if not set(faults) <= {"digitizer", "relay"}:
-        raise LabConfigError(f"config sim.faults.{sorted(set(faults) - {'digitizer', 'relay'})[0]}: unknown key")
+        raise LabConfigError(f"config sim.faults.{sorted(set(faults) - {'digitizer', 'relay'})[0]}: unknown key; "
+                             "valid keys: digitizer, relay")
     return SimLabConfig(**out)
 
 
@@ -160,7 +161,7 @@ def _faults(cls: type, table: Mapping[str, Any], section: str) -> Any:
     kinds = {f.name: f for f in fields(cls)}
     for key, value in table.items():
         if key not in kinds:
-            raise LabConfigError(f"config {section}.{key}: unknown fault")
+            raise LabConfigError(f"config {section}.{key}: unknown fault; valid keys: {', '.join(kinds)}")
         current = getattr(faults, key)
         try:
             if isinstance(current, Trigger):

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.config import table_fields
 from drivers.errors import ConfigError
 
 SECTION = "acquisition"
@@ -39,21 +40,7 @@ def load_acquisition_config(path: str | Path) -> AcquisitionConfig:
 
 
 def parse_acquisition_config(table: Any) -> AcquisitionConfig:
-    """Validate an [acquisition] table: known keys, numbers where numbers belong."""
+    """Validate an [acquisition] table: known keys, numbers where numbers belong (drivers.config.table_fields)."""
     if not isinstance(table, dict):
         raise ConfigError(SECTION, "must be a table")
-    kinds = {f.name: f.type for f in fields(AcquisitionConfig)}
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        if key not in kinds:
-            raise ConfigError(f"{SECTION}.{key}", f"unknown key (known: {', '.join(kinds)})")
-        values[key] = _typed(value, kinds[key], f"{SECTION}.{key}")
-    return AcquisitionConfig(**values)
-
-
-def _typed(value: Any, kind: Any, key: str) -> Any:
-    """An int or a float (ints accepted for floats), never a bool."""
-    name = kind if isinstance(kind, str) else kind.__name__
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or (name == "int" and isinstance(value, float)):
-        raise ConfigError(key, f"expected {'an integer' if name == 'int' else 'a number'}, got {value!r}")
-    return int(value) if name == "int" else float(value)
+    return AcquisitionConfig(**table_fields(AcquisitionConfig, table, SECTION))
