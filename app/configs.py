@@ -1,15 +1,44 @@
-"""Where the project's configuration files live, and reading the rig for a command."""
+"""Where the project's configuration files live, and the one strict loader of every config file (rig, estimation, lab).
+
+A config file is parsed once here; its kind is told from its tables, a file of another kind is refused by name, and
+an unknown table is an error naming it and listing the valid ones. The tables' keys are then checked by their
+owners (estimation.core.config_table for rig and estimation, drivers.config for the lab). Every error is one line,
+`<kind> config <file>: <what>`, of the family's type: RigConfigError, EstimationConfigError, LabConfigError.
+"""
 
 from __future__ import annotations
 
+import tomllib
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
+from typing import Any, TypeVar
 
-from estimation.core.rig import RigConfig, load_rig
+from estimation.core.config_table import ConfigError, EstimationConfigError, RigConfigError, check_tables
+from estimation.core.rig import RIG_TABLES, RigConfig, rig_from_dict
+
+T = TypeVar("T")
 
 # configs/ of the checkout, installed as this package (pyproject.toml's package-dir): the editable install reads
 # the checkout's files, a wheel its own copies.
 DEFAULT_CONFIGS = "app.default_configs"
+
+RIG, ESTIMATION, LAB = "rig", "estimation", "lab"
+TABLES: dict[str, tuple[str, ...]] = {
+    RIG: RIG_TABLES,
+    ESTIMATION: ("planner", "local", "radiosity", "photon"),
+    LAB: ("digitizer", "lamp_bank", "sim", "acquisition"),
+}
+
+
+class LabConfigError(ConfigError):
+    """A lab config (configs/lab-sim.toml, configs/lab-example.toml) is invalid; the message names the table or
+    key."""
+
+    family = "lab config"
+
+
+ERRORS: dict[str, type[ConfigError]] = {RIG: RigConfigError, ESTIMATION: EstimationConfigError, LAB: LabConfigError}
 
 
 def configs_dir() -> Path:
@@ -17,13 +46,67 @@ def configs_dir() -> Path:
     return Path(str(resources.files(DEFAULT_CONFIGS)))
 
 
+def config_kind(data: Mapping[str, Any]) -> str | None:
+    """The kind (RIG, ESTIMATION, LAB) whose tables a parsed config has; None when none or several kinds' do."""
+    kinds = [kind for kind, tables in TABLES.items() if any(name in tables for name in data)]
+    return kinds[0] if len(kinds) == 1 else None
+
+
+def check_config(data: Mapping[str, Any], kind: str) -> None:
+    """A parsed config is of this kind (else refused by its kind's name) and has only this kind's tables."""
+    error = ERRORS[kind]
+    other = config_kind(data)
+    if other is not None and other != kind:
+        raise error(f"it is {_a(other)} config, not {_a(kind)} config (its tables: "
+                    f"{', '.join(f'[{name}]' for name in data)})")
+    check_tables(data, TABLES[kind], error)
+
+
+def read_config(path: str | Path, kind: str) -> dict[str, Any]:
+    """The parsed TOML of a config file of this kind, its tables checked (check_config); errors name the file."""
+    error = ERRORS[kind]
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error("does not exist", path) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"cannot be read ({_one_line(e)})", path) from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"is not valid TOML ({_one_line(e)})", path) from None
+    try:
+        check_config(data, kind)
+    except ConfigError as e:
+        raise e.in_file(path) from None
+    return data
+
+
+def load_config(path: str | Path, kind: str, build: Callable[[dict[str, Any]], T]) -> T:
+    """build(the checked tables of a config file of this kind); a ConfigError from build is re-raised (same type)
+    naming the file."""
+    data = read_config(path, kind)
+    try:
+        return build(data)
+    except ConfigError as e:
+        raise e.in_file(path) from None
+
+
 def rig_for(path: str | Path | None, n_rows: int | None = None, n_cols: int | None = None) -> RigConfig:
     """The rig from a TOML file (default configs/rig.toml, else the RIG.md defaults), at an optional size."""
     default = configs_dir() / "rig.toml"
     if path is not None:
-        rig = load_rig(path)
+        rig = load_config(path, RIG, rig_from_dict)
     elif default.is_file():
-        rig = load_rig(default)
+        rig = load_config(default, RIG, rig_from_dict)
     else:
         rig = RigConfig()
     return rig.with_size(n_rows, n_cols)
+
+
+def _a(kind: str) -> str:
+    """'a rig', 'an estimation'."""
+    return f"{'an' if kind[0] in 'aeiou' else 'a'} {kind}"
+
+
+def _one_line(exc: Exception) -> str:
+    """An exception's text on one line."""
+    return " ".join(str(exc).split())

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.configs import LAB, read_config
 from drivers.config import table_fields
 from drivers.errors import ConfigError
 
@@ -31,12 +31,8 @@ class AcquisitionConfig:
 
 
 def load_acquisition_config(path: str | Path) -> AcquisitionConfig:
-    """[acquisition] of a lab TOML file (missing table = the defaults)."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(str(path), f"cannot read: {' '.join(str(exc).split())}") from exc
-    return parse_acquisition_config(data.get(SECTION, {}))
+    """[acquisition] of a lab TOML file (missing table = the defaults), the file read by app.configs.read_config."""
+    return parse_acquisition_config(read_config(path, LAB).get(SECTION, {}))
 
 
 def parse_acquisition_config(table: Any) -> AcquisitionConfig:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -17,10 +16,10 @@ from typing import Any
 
 from app.acquisition.config import AcquisitionConfig, parse_acquisition_config
 from app.acquisition.turntable import SimTurntable
+from app.configs import LAB, LabConfigError, load_config
 from drivers.closing import ClosesOnExit
 from drivers.config import LabConfig, parse_lab_config
 from drivers.digitizer import Digitizer, Identity
-from drivers.errors import ConfigError
 from drivers.lamp_bank import LampBank
 from sim.lab import SimLab, SimLabConfig, parse_sim_config
 
@@ -43,17 +42,20 @@ class LabSpec:
 
 
 def load_lab(path: str | Path) -> LabSpec:
-    """Read and check every table of a lab TOML; errors are one line naming the file and the key."""
+    """Read and check every table of a lab TOML (app.configs.load_config); errors are one line naming the file and
+    the table or key (LabConfigError)."""
     path = Path(path).expanduser().resolve()
-    if not path.is_file():
-        raise ConfigError(str(path), "lab config does not exist")
+    return load_config(path, LAB, lambda data: lab_spec(path, data))
+
+
+def lab_spec(path: Path, data: Mapping[str, Any]) -> LabSpec:
+    """The LabSpec of a parsed lab TOML; the drivers' and the simulator's errors become LabConfigError."""
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
         devices = parse_lab_config(data)
         acquisition = parse_acquisition_config(data.get("acquisition", {}))
         sim = parse_sim_config(data) if _is_simulated(data) else None
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError, ValueError) as exc:
-        raise ConfigError(str(path), " ".join(str(exc).split())) from exc
+    except ValueError as exc:   # drivers.errors.ConfigError, sim.lab.LabConfigError
+        raise LabConfigError(" ".join(str(exc).removeprefix("config ").split())) from exc
     return LabSpec(path, devices, acquisition, sim)
 
 

@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from app.configs import configs_dir, rig_for
+from app.configs import ESTIMATION, configs_dir, load_config, rig_for
 from app.session.store import Session
 from estimation.core.observe import Observations, observation_geometry
-from estimation.core.rig import ConfigError, RigConfig
+from estimation.core.rig import RigConfig
 from estimation.core.surface import range_to_mesh, valid_range
 from estimation.planning.classify import model_classes
 from estimation.planning.planner import (
@@ -55,20 +54,12 @@ class PlanOutcome:
 
 
 def load_planner_config(path: str | Path | None = None) -> PlannerConfig:
-    """[planner] of an estimation TOML (default configs/estimation.toml; the built-in defaults if absent)."""
+    """[planner] of an estimation TOML (default configs/estimation.toml; the built-in defaults if absent), read
+    through app.configs.load_config: another kind of file, an unknown table or key is an EstimationConfigError."""
     file = Path(path) if path is not None else configs_dir() / ESTIMATION_CONFIG
     if path is None and not file.is_file():
         return PlannerConfig()
-    try:
-        data = tomllib.loads(file.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"estimation config: {file} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"estimation config: {file} is not valid TOML ({' '.join(str(e).split())})") from None
-    try:
-        return planner_config_from_dict(data)
-    except ConfigError as e:
-        raise ConfigError(f"{e} (in {file})") from None
+    return load_config(file, ESTIMATION, planner_config_from_dict)
 
 
 def with_choices(cfg: PlannerConfig, planner: str | None, classify: str | None) -> PlannerConfig:

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from app.acquisition import planning, scan
+from app.acquisition.devices import load_lab
 from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
 from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
@@ -236,6 +237,8 @@ def cmd_gui(a: argparse.Namespace) -> int:
     """refscan gui (imports Qt only when asked)."""
     from app.gui.launch import run
 
+    if a.lab is not None:
+        load_lab(a.lab)   # a bad lab file is a one-line error (exit 2) before any window opens
     return run(a.session, a.lab, a.screenshot, a.view)
 
 

@@ -5,14 +5,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from app.configs import configs_dir
+from app.configs import ESTIMATION, check_config, configs_dir, load_config, read_config
 from app.methods.local import run_local
 from app.methods.photon import forward_photon, run_photon
 from app.methods.prepared import MethodOutput, PipelineError, Prepared, captured_radiance, coverage, prepare
@@ -40,37 +39,30 @@ class EstimationConfig:
 
 
 def load_estimation_config(path: str | Path | None = None) -> EstimationConfig:
-    """Read configs/estimation.toml (or `path`); sections this pipeline does not use are left to their owners."""
+    """Read configs/estimation.toml (or `path`) through app.configs.load_config: a file of another kind, an unknown
+    table or key is an EstimationConfigError naming it; [planner] is left to its owner (load_planner_config)."""
     path = Path(path) if path is not None else configs_dir() / "estimation.toml"
-    if not path.is_file():
-        if path == configs_dir() / "estimation.toml":
-            return EstimationConfig()
-        raise PipelineError(f"estimation config: {path} does not exist")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise PipelineError(f"estimation config: {path} is not valid TOML ({e})") from None
-    return estimation_config_from_dict(data)
+    if not path.is_file() and path == configs_dir() / "estimation.toml":
+        return EstimationConfig()
+    return load_config(path, ESTIMATION, estimation_config_from_dict)
 
 
 def estimation_config_from_dict(data: dict) -> EstimationConfig:
-    """The config from parsed estimation TOML (plain dicts, as a batch job ships it to its workers)."""
+    """The config from parsed estimation TOML (plain dicts, as a batch job ships it to its workers); as strict as
+    the file: tables of another kind or unknown ones are errors."""
+    check_config(data, ESTIMATION)
     return EstimationConfig(local=local_config_from_dict(data.get("local", {})),
                             radiosity=radiosity_config_from_dict(data.get("radiosity", {})),
                             photon=photon_config_from_dict(data.get("photon", {})))
 
 
 def estimation_config_data(path: str | Path | None = None) -> dict:
-    """The parsed estimation TOML at path (default configs/estimation.toml; {} when that default is absent)."""
+    """The parsed estimation TOML at path, its tables checked (default configs/estimation.toml; {} when that default
+    is absent)."""
     path = Path(path) if path is not None else configs_dir() / "estimation.toml"
-    if not path.is_file():
-        if path == configs_dir() / "estimation.toml":
-            return {}
-        raise PipelineError(f"estimation config: {path} does not exist")
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise PipelineError(f"estimation config: {path} is not valid TOML ({e})") from None
+    if not path.is_file() and path == configs_dir() / "estimation.toml":
+        return {}
+    return read_config(path, ESTIMATION)
 
 
 def with_variant(cfg: EstimationConfig, variant: str | None) -> EstimationConfig:

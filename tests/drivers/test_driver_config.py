@@ -86,3 +86,9 @@ def test_unreadable_file_is_a_config_error(tmp_path: Path) -> None:
     bad.write_text("[digitizer\n")
     with pytest.raises(ConfigError, match="bad.toml"):
         load_lab_config(bad)
+
+
+def test_unknown_key_lists_the_valid_keys() -> None:
+    with pytest.raises(ConfigError, match=r"^config lamp_bank\.hots: unknown key; valid keys: transport, host, .*"
+                                          r"profile, profiles$"):
+        parse_lab_config(tomllib.loads('[lamp_bank]\nhots = "127.0.0.1"'))
