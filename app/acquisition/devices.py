@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from app.acquisition.config import AcquisitionConfig, parse_acquisition_config
+from app.acquisition.errors import device_errors
 from app.acquisition.turntable import SimTurntable
 from drivers.closing import ClosesOnExit
 from drivers.config import LabConfig, parse_lab_config
@@ -114,6 +115,12 @@ class LabDevices(ClosesOnExit):
             self.lamp_bank.close()
         finally:
             self.digitizer.close()
+
+
+def connect_devices(config: LabConfig) -> LabDevices:
+    """LabDevices.connect with a device failure raised as AcquisitionError (`device: connect: step: detail`)."""
+    with device_errors("connect"):
+        return LabDevices.connect(config)
 
 
 def _recover(digitizer: Digitizer) -> None:

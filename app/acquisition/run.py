@@ -1,9 +1,11 @@
 """One acquisition over connected lab devices: range scan -> plan -> per lamp: on, scan, check, store, off.
 
-Every completed step is recorded before the next begins (range.exr, [plan], each [captures.lamp_XXX] with
-its sha256 in session.toml; one log.jsonl line per step), so `acquire` on a session that was interrupted at
-any point -- exception, abort flag, Ctrl-C, kill -9 -- continues where it stopped and captures only the lamps
-that are not stored and verified. Every exit path switches all lamps off. See docs/acquisition.md.
+Three public steps, each resumable and each a run of its own (log lines, events, cancel token, lamps off on every
+exit, driver errors raised as AcquisitionError): `scan_range` (range.exr), `plan` ([plan]) and `capture` (one lamp,
+a list, or every pending lamp). `acquire` is their composition in one run. Every completed step is recorded before
+the next begins (range.exr, [plan], each [captures.lamp_XXX] with its sha256 in session.toml; one log.jsonl line
+per step), so a session that was interrupted at any point -- exception, cancel token, Ctrl-C, kill -9 -- continues
+where it stopped and captures only the lamps that are not stored and verified. See docs/acquisition.md.
 """
 
 from __future__ import annotations
@@ -12,14 +14,16 @@ import logging
 import statistics
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from numbers import Integral
 from pathlib import Path
 
 import numpy as np
 
 from app.acquisition.config import AcquisitionConfig
 from app.acquisition.devices import LabDevices
+from app.acquisition.errors import AcquisitionAborted, AcquisitionError, device_failure
 from app.acquisition.events import AcquisitionEvent, EventSink, Stage, ignore
 from app.acquisition.image_check import ImageRejected, check_lit_lamps, check_range, check_texture
 from app.acquisition.planning import load_planner_config, log_fields, plan_range
@@ -34,18 +38,6 @@ DRIVER_LOGGER = "drivers"
 # What a new try of a capture may clear: a digitizer or relay-board fault reply, a bad drop-folder file, coils
 # that read back wrong (a stuck relay fails again on the next try's read-back and ends the session).
 RETRYABLE = (DeviceFault, ImageError, ReadbackMismatch)
-
-
-class AcquisitionError(RuntimeError):
-    """An acquisition step failed: `device: step: detail`, with every lamp switched off."""
-
-    def __init__(self, device: str, step: str, detail: str) -> None:
-        self.device, self.step, self.detail = device, step, detail
-        super().__init__(f"{device}: {step}: {detail}")
-
-
-class AcquisitionAborted(AcquisitionError):
-    """The abort flag was set; lamps are off and the session can be resumed."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +56,7 @@ class LampTiming:
 
 @dataclass
 class AcquisitionResult:
-    """What one acquire() call did."""
+    """What one run (acquire() or a single step) did."""
 
     captured: list[int] = field(default_factory=list)
     reused: list[int] = field(default_factory=list)
@@ -78,6 +70,40 @@ class AcquisitionResult:
         return statistics.median(t.overhead_s for t in self.timings) if self.timings else None
 
 
+Lamps = int | Sequence[int] | None
+
+
+def scan_range(session: Session, devices: LabDevices, *, events: EventSink | None = None,
+               cancel: threading.Event | None = None) -> AcquisitionResult:
+    """The range scan with every lamp off, checked and stored (reused if recorded); lamps off on every exit."""
+    run = _Run(session, devices, events, cancel)
+    return run.execute(run.range, done=run.range_done)
+
+
+def plan(session: Session, *, planner: PlannerConfig | None = None, events: EventSink | None = None,
+         cancel: threading.Event | None = None) -> AcquisitionResult:
+    """Plan the lamps from the stored range image and record them (reused if the session has a plan)."""
+    config = planner or load_planner_config()
+    run = _Run(session, None, events, cancel)
+    return run.execute(lambda: run.plan(config), done=run.plan_done)
+
+
+def capture(
+    session: Session,
+    devices: LabDevices,
+    config: AcquisitionConfig | None = None,
+    *,
+    lamps: Lamps = None,
+    events: EventSink | None = None,
+    cancel: threading.Event | None = None,
+    capture_meta: Mapping[str, str | int | float | bool] | None = None,
+) -> AcquisitionResult:
+    """Capture `lamps` (one, a list, or None = every pending lamp) that are not stored and verified; lamps off."""
+    asked = _requested(session, lamps)
+    run = _Run(session, devices, events, cancel, config, capture_meta)
+    return run.execute(lambda: run.captures(asked), done=run.captures_done)
+
+
 def acquire(
     session: Session,
     devices: LabDevices,
@@ -88,20 +114,45 @@ def acquire(
     abort: threading.Event | None = None,
     capture_meta: Mapping[str, str | int | float | bool] | None = None,
 ) -> AcquisitionResult:
-    """Finish the session's acquisition (all of it, or what an interrupted run left); lamps off on every exit."""
-    run = _Run(session, devices, config or AcquisitionConfig(), planner or load_planner_config(),
-               events or ignore, abort or threading.Event(), dict(capture_meta or {}))
-    return run.execute()
+    """Finish the session's acquisition (all of it, or what an interrupted run left); lamps off on every exit.
+
+    The composition of scan_range, plan and capture in one run: one acquisition_started ... acquisition_finished
+    in the log, one event stream CONNECT .. DONE, one cancel token (`abort`).
+    """
+    planner_config = planner or load_planner_config()
+    run = _Run(session, devices, events, abort, config, capture_meta)
+
+    def steps() -> None:
+        run.range()
+        run.plan(planner_config)
+        run.captures(None)
+
+    return run.execute(steps, done=run.captures_done)
+
+
+def _requested(session: Session, lamps: Lamps) -> list[int] | None:
+    """The lamps a capture asks for, in the order given (None = every pending lamp); each planned or held out."""
+    if lamps is None:
+        return None
+    asked = list(dict.fromkeys(int(p) for p in ([lamps] if isinstance(lamps, Integral) else lamps)))
+    wanted = set(session.plan) | set(session.held_out)
+    stray = [p for p in asked if p not in wanted]
+    if stray:
+        raise ValueError(f"session {session.path}: lamp(s) {stray} are neither planned nor held out")
+    return asked
 
 
 class _Run:
-    """The state of one acquire() call."""
+    """The state of one run: a single step, or acquire()'s composition of all three."""
 
-    def __init__(self, session: Session, devices: LabDevices, config: AcquisitionConfig, planner: PlannerConfig,
-                 sink: EventSink, abort: threading.Event, meta: dict) -> None:
-        self.session, self.devices, self.config, self.planner = session, devices, config, planner
-        self.sink, self.abort, self.meta = sink, abort, meta
-        self.dig, self.bank = devices.digitizer, devices.lamp_bank
+    def __init__(self, session: Session, devices: LabDevices | None, sink: EventSink | None,
+                 cancel: threading.Event | None, config: AcquisitionConfig | None = None,
+                 meta: Mapping[str, str | int | float | bool] | None = None) -> None:
+        self.session, self.devices = session, devices
+        self.config, self.meta = config or AcquisitionConfig(), dict(meta or {})
+        self.sink, self.abort = sink or ignore, cancel or threading.Event()
+        self.dig = devices.digitizer if devices is not None else None
+        self.bank = devices.lamp_bank if devices is not None else None
         self.shape = (session.rig.n_rows, session.rig.n_cols)
         self.result = AcquisitionResult()
         self.step = "start"
@@ -110,17 +161,16 @@ class _Run:
         self.t0 = time.perf_counter()
 
     # ------------------------------------------------------------------ flow
-    def execute(self) -> AcquisitionResult:
-        """Run every remaining step; on any failure switch lamps off, log it, and raise."""
+    def execute(self, steps: Callable[[], None], done: Callable[[], str]) -> AcquisitionResult:
+        """Run the steps between the opening and closing log lines; on any failure lamps off, log it, and raise."""
         handler = _SessionLogHandler(self.session)
         logging.getLogger(DRIVER_LOGGER).addHandler(handler)
         try:
-            self.session.log("acquisition_started", **self.devices.describe())
-            self._emit(Stage.CONNECT, f"connected to {self.dig.device} and {self.bank.device}")
-            self._range()
-            self._plan()
-            self._captures()
-            self._finish()
+            if self.devices is not None:
+                self.session.log("acquisition_started", **self.devices.describe())
+                self._emit(Stage.CONNECT, f"connected to {self.dig.device} and {self.bank.device}")
+            steps()
+            self._finish(done())
             return self.result
         except AcquisitionAborted as exc:
             self._stopped(exc, "acquisition_aborted", Stage.ABORTED)
@@ -129,7 +179,7 @@ class _Run:
             self._stopped(exc, "acquisition_aborted", Stage.ABORTED)
             raise
         except DeviceError as exc:
-            err = AcquisitionError(exc.device, f"{self.step}: {exc.step}", exc.detail)
+            err = device_failure(exc, self.step)
             self._stopped(err, "acquisition_failed", Stage.FAILED)
             raise err from exc
         except ImageRejected as exc:
@@ -142,7 +192,7 @@ class _Run:
         finally:
             logging.getLogger(DRIVER_LOGGER).removeHandler(handler)
 
-    def _range(self) -> None:
+    def range(self) -> None:
         """Range scan with every lamp off, checked and stored (skipped if range.exr is already recorded)."""
         if (self.session.path / RANGE).is_file():
             self.result.range_reused = True
@@ -160,7 +210,7 @@ class _Run:
         self.session.log("range_scanned", scan_file=path.name, scan_id=header.get("scan_id"),
                          seconds=round(time.perf_counter() - t0, 4))
 
-    def _plan(self) -> None:
+    def plan(self, planner: PlannerConfig) -> None:
         """Plan the lamps from the stored range image (skipped if the session already has a plan)."""
         if self.session.plan:
             self.session.log("plan_reused", selected=self.session.plan)
@@ -169,23 +219,41 @@ class _Run:
         self.step = "plan"
         self._check_abort()
         self._emit(Stage.PLAN, "planning the lamps")
-        outcome = plan_range(self.session.read_range(), self.session.rig, self.planner)
+        outcome = plan_range(self.session.read_range(), self.session.rig, planner)
         self.session.set_plan(list(outcome.report["selected"]))
         self.session.log("plan", **log_fields(outcome.report))
         self.result.plan_report = outcome.report
         self._emit(Stage.PLAN, f"planned {len(self.session.plan)} lamps")
 
-    def _captures(self) -> None:
-        """Capture every planned (then held-out) lamp that is not stored and verified."""
+    def captures(self, lamps: list[int] | None) -> None:
+        """Capture the asked lamps (None = every planned, then held-out, lamp) that are not stored and verified.
+
+        k of n counts over the whole session: n planned and held-out lamps, k of them stored.
+        """
         wanted = self.session.plan + [p for p in self.session.held_out if p not in self.session.plan]
-        todo = self.session.pending_lamps()
-        self.result.reused = [p for p in wanted if p not in todo]
-        self.n, self.k = len(wanted), len(self.result.reused)
+        pending = self.session.pending_lamps()
+        asked = wanted if lamps is None else lamps
+        todo = [p for p in asked if p in pending]
+        self.result.reused = [p for p in asked if p not in todo]
+        self.n, self.k = len(wanted), len(wanted) - len(pending)
         if self.result.reused:
             self.session.log("captures_reused", lamps=self.result.reused)
         for lamp in todo:
             self._capture(lamp)
             self.k += 1
+
+    def range_done(self) -> str:
+        """The closing event's message of a range-scan run."""
+        return "range scan already recorded" if self.result.range_reused else "range scan stored"
+
+    def plan_done(self) -> str:
+        """The closing event's message of a planning run."""
+        verb = "planned" if self.result.plan_report is not None else "plan already recorded:"
+        return f"{verb} {len(self.session.plan)} lamps"
+
+    def captures_done(self) -> str:
+        """The closing event's message of a capture run (and of acquire)."""
+        return f"{len(self.result.captured)} captured, {len(self.result.reused)} already stored"
 
     def _capture(self, lamp: int) -> None:
         """Exactly this lamp on (read back), texture scan, check, store atomically, lamp off."""
@@ -253,16 +321,17 @@ class _Run:
             raise ReadbackMismatch(self.bank.device, "read back after the texture scan",
                                    [(p, *mapping[p], p == lamp, states[p]) for p in wrong])
 
-    def _finish(self) -> None:
+    def _finish(self, message: str) -> None:
         """Every lamp off (verified), the closing log line and event."""
         self.step = "finish"
-        self.bank.all_off()
+        if self.bank is not None:
+            self.bank.all_off()
         self.result.seconds = time.perf_counter() - self.t0
         median = self.result.overhead_median()
         self.session.log("acquisition_finished", captured=self.result.captured, reused=self.result.reused,
                          seconds=round(self.result.seconds, 3),
                          overhead_s_median=None if median is None else round(median, 4))
-        self._emit(Stage.DONE, f"{len(self.result.captured)} captured, {len(self.result.reused)} already stored")
+        self._emit(Stage.DONE, message)
 
     # --------------------------------------------------------------- helpers
     def _read(self, path: Path, names: tuple[str, ...]) -> tuple[dict[str, np.ndarray], dict]:
@@ -304,7 +373,8 @@ class _Run:
     def _stopped(self, exc: BaseException, event: str, stage: Stage) -> None:
         """Failure path: lamps off (best effort), the log line, the final event; never raises."""
         try:
-            self.bank.all_off()
+            if self.bank is not None:
+                self.bank.all_off()
         except BaseException as off:  # the bank's own emergency-off already ran; report and go on
             log.error("%s: all off after %s failed: %s", self.bank.device, type(exc).__name__, off)
         detail = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else str(exc) or type(exc).__name__

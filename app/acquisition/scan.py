@@ -15,17 +15,16 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, TextIO
 
-from app.acquisition.devices import LabDevices, LabSpec, load_lab, open_lab
+from app.acquisition.devices import LabSpec, connect_devices, load_lab, open_lab
 from app.acquisition.events import AcquisitionEvent, EventSink, Stage
 from app.acquisition.planning import load_planner_config
-from app.acquisition.run import AcquisitionError, AcquisitionResult, acquire
+from app.acquisition.run import AcquisitionResult, acquire
 from app.acquisition.simulate import SimOptions
 from app.acquisition.turntable import SimTurntable
 from app.cli.progress import ProgressBar
 from app.configs import configs_dir, rig_for
 from app.session.atomic import is_temp_file
 from app.session.store import MANIFEST, TRUTH, Session, SessionError
-from drivers.errors import DeviceError
 from estimation.core.rig import RigConfig
 from estimation.planning.planner import PlannerConfig
 
@@ -156,11 +155,7 @@ def run(setup: ScanSetup, events: EventSink | None = None, abort: threading.Even
     """Start the lab, connect, create or reopen the session, and acquire it; every lamp is off afterwards."""
     turntable = SimTurntable(setup.scene, setup.rig, setup.options) if setup.options and setup.scene else None
     with open_lab(setup.lab, turntable, **sim_overrides) as lab_config:
-        try:
-            devices = LabDevices.connect(lab_config)
-        except DeviceError as exc:
-            raise AcquisitionError(exc.device, f"connect: {exc.step}", exc.detail) from exc
-        with devices:
+        with connect_devices(lab_config) as devices:
             session = setup.session or _create(setup)
             if turntable is not None and not (session.path / TRUTH).is_file():
                 session.write_truth(*turntable.truth())
