@@ -17,6 +17,11 @@ from sim.render import Renderer
 from sim.scenes import SCENE_NAMES, get_scene
 
 
+def scene_names() -> tuple[str, ...]:
+    """The built-in scenes a simulated turntable can hold."""
+    return SCENE_NAMES
+
+
 def texture_key(lamps: Set[int], n_lamps: int) -> int:
     """Noise-stream key of a capture: the lamp for a single lamp (as refscan simulate), else past every lamp."""
     if len(lamps) == 1:

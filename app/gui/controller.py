@@ -333,8 +333,9 @@ class Controller(QObject):
         self.plans = None
         self.v.capture.begin()
         self._start("range scan", lambda r, a: acquire.scan_range(open_session(path), link, r, a), exclusive=True,
-                    progress=self._on_event, done=lambda _r: self._after_device_task("range scan stored", plan=True),
-                    failed=self._device_failed)
+                    progress=self._on_event, failed=self._device_failed,
+                    done=lambda res: self._after_device_task(
+                        "range scan already recorded" if res.range_reused else "range scan stored", plan=True))
 
     def load_plan(self) -> None:
         """Plan the session's range scan (for the curves and edits) and show what the session records."""
@@ -420,7 +421,7 @@ class Controller(QObject):
     # ------------------------------------------------------------ capture
 
     def capture(self) -> None:
-        """The lamps still missing, through app.acquisition.run (range scan and plan too if they are missing)."""
+        """The lamps still missing, through app.acquisition.run's steps (range scan and plan too if missing)."""
         if not self._need("capture"):
             return
         path, link = self.session_path, self.link

@@ -19,8 +19,8 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.acquisition.turntable import scene_names
 from app.gui.lab_link import DeviceRow
-from sim.scenes import SCENE_NAMES
 
 
 class DevicesPanel(QGroupBox):
@@ -39,7 +39,7 @@ class DevicesPanel(QGroupBox):
         browse.setMaximumWidth(28)
         browse.clicked.connect(self._browse)
         self.scene_combo = QComboBox()
-        self.scene_combo.addItems(list(SCENE_NAMES))
+        self.scene_combo.addItems(list(scene_names()))
         self.scene_combo.setCurrentText("duck")
         self.scene_combo.setToolTip("what the simulated digitizer has on its turntable (a recorded session's own "
                                     "scene wins)")

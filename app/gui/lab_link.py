@@ -1,4 +1,8 @@
-"""The GUI's connection to a lab: app.acquisition.devices held open between operations (no Qt, no drivers)."""
+"""The GUI's connection to a lab: app.acquisition.devices held open between operations (no Qt).
+
+The lab's devices are reached only through app.acquisition: every failure of theirs arrives here as an
+AcquisitionError naming the device and the step.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.acquisition.devices import LabDevices, LabSpec, load_lab, open_lab
+from app.acquisition.devices import LabDevices, LabSpec, connect_devices, load_lab, open_lab
+from app.acquisition.errors import device_errors
 from app.acquisition.scan import RENDER_DEFAULTS
 from app.acquisition.simulate import SimOptions
 from app.acquisition.turntable import SimTurntable
@@ -90,7 +95,7 @@ class LabLink:
             if turntable is not None and rig is not None:
                 turntable.use(rig)
             config = stack.enter_context(open_lab(spec, turntable))
-            devices = LabDevices.connect(config)
+            devices = connect_devices(config)
             stack.callback(devices.close)
         except BaseException:
             stack.close()
@@ -114,16 +119,19 @@ class LabLink:
 
     def lamps_on(self) -> list[int]:
         """Lamps the relay board reports on (read back over the bus)."""
-        return [p for p, on in enumerate(self.devices.lamp_bank.read_states()) if on]
+        with device_errors("read back the lamps"):
+            return [p for p, on in enumerate(self.devices.lamp_bank.read_states()) if on]
 
     def all_off(self) -> None:
         """Every lamp off, verified by read-back."""
-        self.devices.lamp_bank.all_off()
+        with device_errors("all lamps off"):
+            self.devices.lamp_bank.all_off()
 
     def rows(self) -> list[DeviceRow]:
         """Identity and live state of each device (queries both over their links)."""
         dig, bank, ident = self.devices.digitizer, self.devices.lamp_bank, self.devices.identity
-        st = dig.status()
+        with device_errors("device status"):
+            st = dig.status()
         state = {"IDLE": f"idle (last scan {st.last_id})", "BUSY": f"busy: {st.kind} scan {st.scan_id} {st.percent}%",
                  "ERROR": f"fault {st.code}"}.get(st.state, st.state)
         on = self.lamps_on()
@@ -141,4 +149,5 @@ class LabLink:
 
     def close(self) -> None:
         """All lamps off, links closed, the simulated lab stopped."""
-        self._stack.close()
+        with device_errors("disconnect"):
+            self._stack.close()

@@ -11,7 +11,7 @@ from typing import Any
 
 from PySide6.QtCore import QCoreApplication, QEventLoop, QObject, QRunnable, QThreadPool, Signal, Slot
 
-from drivers.errors import DeviceError
+from app.acquisition.errors import AcquisitionError
 
 log = logging.getLogger(__name__)
 
@@ -24,11 +24,11 @@ class Aborted(Exception):
 
 
 def readable(exc: BaseException) -> str:
-    """A one-line message for the operator: device errors and value errors as they are, others typed."""
+    """A one-line message for the operator: acquisition, value and OS errors as they are, others typed."""
     text = " ".join(str(exc).split())
     if isinstance(exc, Aborted):
         return text or "aborted by the operator"
-    if isinstance(exc, (DeviceError, ValueError, OSError)) and text:
+    if isinstance(exc, (AcquisitionError, ValueError, OSError)) and text:
         return text
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
@@ -94,7 +94,7 @@ class Task(QRunnable):
         try:
             result = self.fn(self.relay.progress.emit, self.abort)
         except BaseException as exc:  # the GUI must survive anything a task does
-            if not isinstance(exc, (Aborted, DeviceError, ValueError, OSError)):
+            if not isinstance(exc, (Aborted, AcquisitionError, ValueError, OSError)):
                 log.exception("task %s failed", self.name)
             outcome: tuple[bool, object] = (False, f"{self.name}: {readable(exc)}")
         else:

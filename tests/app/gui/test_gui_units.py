@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from app.acquisition.errors import AcquisitionError
 from app.gui.figures import iteration_series
 from app.gui.imaging import auto_exposure, tone_map
 from app.gui.steps import next_step, session_steps
 from app.gui.views.capture_view import remaining_seconds
 from app.gui.views.estimate_view import parse_iteration
 from app.gui.workers import Aborted, readable
-from drivers.errors import DeviceFault
 
 
 def info(**kw):
@@ -50,7 +50,7 @@ def test_iteration_records_with_any_key_names_give_a_curve():
 
 
 def test_errors_read_as_one_line_naming_the_device():
-    exc = DeviceFault("digitizer (/dev/pts/3)", "texture scan", 50, "SCAN hardware fault")
+    exc = AcquisitionError("digitizer (/dev/pts/3)", "texture scan", "error 50: SCAN hardware fault")
     assert readable(exc) == "digitizer (/dev/pts/3): texture scan: error 50: SCAN hardware fault"
     assert readable(KeyError("x")) == "KeyError: 'x'"
     assert readable(Aborted()) == "aborted by the operator"
