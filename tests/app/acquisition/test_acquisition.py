@@ -1,4 +1,5 @@
-"""Acquisition over the simulated lab (real pty, real loopback Modbus): sessions, faults, stuck relays, abort."""
+"""Acquisition over the simulated lab (real pty, real loopback Modbus): sessions, faults, stuck relays, abort, and
+the steps (scan_range, plan, capture) alone and composed."""
 
 from __future__ import annotations
 
@@ -11,9 +12,17 @@ import numpy as np
 import pytest
 from labkit import lamps_on_the_wire, quick_lab_config, quick_sim_config
 
-from app.acquisition.devices import LabDevices
+from app.acquisition.devices import LabDevices, connect_devices
 from app.acquisition.events import AcquisitionEvent, Stage
-from app.acquisition.run import AcquisitionAborted, AcquisitionError, AcquisitionResult, acquire
+from app.acquisition.run import (
+    AcquisitionAborted,
+    AcquisitionError,
+    AcquisitionResult,
+    acquire,
+    capture,
+    plan,
+    scan_range,
+)
 from app.acquisition.simulate import SimOptions, simulate_session
 from app.acquisition.turntable import SimTurntable
 from app.configs import rig_for
@@ -43,6 +52,18 @@ class Bench:
         """The session log's event names."""
         return [r["event"] for r in self.session.read_log()]
 
+    def scan_range(self, **kw: object) -> AcquisitionResult:
+        """The range step alone on the bench's session."""
+        return scan_range(self.session, self.devices, **kw)
+
+    def plan(self, **kw: object) -> AcquisitionResult:
+        """The plan step alone on the bench's session."""
+        return plan(self.session, **kw)
+
+    def capture(self, **kw: object) -> AcquisitionResult:
+        """The capture step alone on the bench's session."""
+        return capture(self.session, self.devices, **kw)
+
 
 def _session(path: Path) -> tuple[Session, SimTurntable]:
     """A new sphere session and its turntable."""
@@ -55,9 +76,9 @@ def make_bench(tmp_path: Path) -> Iterator[Callable[..., Bench]]:
     """Start a lab (optionally with a texture hook wrapper and config changes), connect, new session."""
     stack: list[tuple[SimLab, LabDevices]] = []
 
-    def make(wrap: Callable | None = None, **sim: object) -> Bench:
-        session, turntable = _session(tmp_path / "session")
-        config = quick_sim_config(tmp_path)
+    def make(wrap: Callable | None = None, name: str = "session", **sim: object) -> Bench:
+        session, turntable = _session(tmp_path / name)
+        config = quick_sim_config(tmp_path / "labs" / name)
         for key, value in sim.items():
             setattr(config, key, value)
         texture = wrap(turntable.texture) if wrap else turntable.texture
@@ -299,3 +320,98 @@ def test_ctrl_c_during_a_scan_leaves_lamps_off_and_is_logged(bench: Bench) -> No
         bench.acquire(events=interrupt)
     assert lamps_on_the_wire(bench.lab) == [] and bench.events()[-1] == "acquisition_aborted"
     assert bench.session.captured_lamps() == []
+
+
+# ------------------------------------------------------------------ the steps alone and composed
+
+FRAME = {"session_created", "acquisition_started", "acquisition_finished"}
+
+
+def _step_lines(session: Session) -> list[tuple]:
+    """The session log without the lines that open and close a run: (event, lamp, k, n, sha256) per line."""
+    return [(r["event"], r.get("lamp"), r.get("k"), r.get("n"), r.get("sha256"))
+            for r in session.read_log() if r["event"] not in FRAME]
+
+
+def test_scan_range_alone_stores_the_range_and_stops_with_lamps_off(bench: Bench) -> None:
+    result = bench.scan_range()
+    assert not result.range_reused and (bench.session.path / "range.exr").is_file()
+    assert bench.session.plan == [] and bench.session.captured_lamps() == []
+    assert bench.events() == ["session_created", "acquisition_started", "range_scanned", "acquisition_finished"]
+    assert lamps_on_the_wire(bench.lab) == []
+
+
+def test_scan_range_on_a_recorded_range_reuses_it_without_scanning(bench: Bench) -> None:
+    bench.scan_range()
+    scans = bench.lab.digitizer.commands.count("SCAN RANGE")
+    again = bench.scan_range()
+    assert scans == 1 and again.range_reused and bench.lab.digitizer.commands.count("SCAN RANGE") == scans
+    assert bench.events()[-2:] == ["range_reused", "acquisition_finished"]
+
+
+def test_capture_of_one_lamp_stores_exactly_that_lamp(bench: Bench, tmp_path: Path) -> None:
+    bench.scan_range()
+    bench.plan()
+    lamp = bench.session.plan[1]
+    result = bench.capture(lamps=lamp)
+    assert result.captured == [lamp] and bench.session.captured_lamps() == [lamp]
+    direct = simulate_session(tmp_path / "direct", SCENE, [lamp], bench.session.rig, OPTIONS)
+    assert bench.session.capture_entry(lamp)["sha256"] == direct.capture_entry(lamp)["sha256"]
+    assert lamps_on_the_wire(bench.lab) == []
+
+
+def test_capture_refuses_a_lamp_that_is_neither_planned_nor_held_out(bench: Bench) -> None:
+    bench.scan_range()
+    bench.plan()
+    stray = next(p for p in range(bench.session.rig.n_lamps) if p not in bench.session.plan)
+    before = bench.events()
+    with pytest.raises(ValueError, match=f"\\[{stray}\\] are neither planned nor held out"):
+        bench.capture(lamps=[bench.session.plan[0], stray])
+    assert bench.events() == before and bench.session.captured_lamps() == []
+
+
+def test_cancel_mid_capture_aborts_with_lamps_off_and_resume_captures_only_the_rest(bench: Bench) -> None:
+    bench.scan_range()
+    bench.plan()
+    cancel = threading.Event()
+
+    def cancel_while_second_lamp_turns(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.k == 1 and event.percent == 50:
+            cancel.set()
+
+    with pytest.raises(AcquisitionAborted):
+        bench.capture(events=cancel_while_second_lamp_turns, cancel=cancel)
+    first, rest = bench.session.plan[0], bench.session.plan[1:]
+    assert lamps_on_the_wire(bench.lab) == [] and bench.events()[-1] == "acquisition_aborted"
+    assert Session.open(bench.session.path, verify=True).captured_lamps() == [first]
+    resumed = bench.capture()
+    assert resumed.reused == [first] and resumed.captured == rest
+
+
+def test_acquire_is_scan_range_then_plan_then_capture(make_bench: Callable[..., Bench]) -> None:
+    whole, steps = make_bench(name="whole"), make_bench(name="steps")
+    seen_whole: list[AcquisitionEvent] = []
+    seen_steps: list[AcquisitionEvent] = []
+    whole.acquire(events=seen_whole.append)
+    steps.scan_range(events=seen_steps.append)
+    steps.plan(events=seen_steps.append)
+    steps.capture(events=seen_steps.append)
+    assert steps.session.plan == whole.session.plan
+    assert {p: steps.session.capture_entry(p)["sha256"] for p in steps.session.captured_lamps()} == \
+        {p: whole.session.capture_entry(p)["sha256"] for p in whole.session.captured_lamps()}
+    assert _step_lines(steps.session) == _step_lines(whole.session)
+
+    def inner(seen: list[AcquisitionEvent]) -> list[tuple]:
+        return [(e.stage, e.message, e.k, e.n, e.lamp, e.percent) for e in seen
+                if e.stage not in (Stage.CONNECT, Stage.DONE)]
+
+    assert inner(seen_steps) == inner(seen_whole)
+
+
+def test_connect_devices_raises_a_stuck_relay_as_an_acquisition_error(tmp_path: Path) -> None:
+    config = quick_sim_config(tmp_path)
+    config.relay_faults.stuck_on = {17}
+    with SimLab(config) as lab, pytest.raises(AcquisitionError) as err:
+        connect_devices(quick_lab_config(lab))
+    assert err.value.device.startswith("lamp bank") and err.value.step == "connect: connect: all off"
+    assert "lamp 17 (unit 1 coil 17) reads on" in err.value.detail
