@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from app.acquisition.config import AcquisitionConfig, parse_acquisition_config
+from app.acquisition.errors import device_errors
 from app.acquisition.turntable import SimTurntable
 from app.configs import LAB, LabConfigError, load_config
 from drivers.closing import ClosesOnExit
@@ -116,6 +117,12 @@ class LabDevices(ClosesOnExit):
             self.lamp_bank.close()
         finally:
             self.digitizer.close()
+
+
+def connect_devices(config: LabConfig) -> LabDevices:
+    """LabDevices.connect with a device failure raised as AcquisitionError (`device: connect: step: detail`)."""
+    with device_errors("connect"):
+        return LabDevices.connect(config)
 
 
 def _recover(digitizer: Digitizer) -> None:
