@@ -23,6 +23,7 @@ from drivers.config import LabConfig, parse_lab_config
 from drivers.digitizer import Digitizer, Identity
 from drivers.lamp_bank import LampBank
 from sim.lab import SimLab, SimLabConfig, parse_sim_config
+from sim.lab import main as sim_lab_main
 
 log = logging.getLogger(__name__)
 
@@ -138,8 +139,6 @@ def _recover(digitizer: Digitizer) -> None:
 
 def run_sim_lab(spec: LabSpec, turntable: SimTurntable) -> int:
     """`refscan sim-lab`: serve the simulated lab with this turntable until Ctrl-C (sim.lab.main prints endpoints)."""
-    from sim.lab import main
-
     if spec.sim is None:
         raise ValueError(f"lab {spec.path} has no [sim] table (or names a digitizer port): not a simulated lab")
-    return main(["--config", str(spec.path)], turntable.range_image, turntable.texture)
+    return sim_lab_main(["--config", str(spec.path)], turntable.range_image, turntable.texture)
