@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import numpy as np
 
+from app.methods.events import Emitter, silent
 from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, state_map, to_maps
 from app.methods.savings import specular_fit_seconds
 from estimation.core.fill import fill
@@ -15,8 +15,9 @@ from estimation.core.states import NOT_ESTIMABLE
 from estimation.local import LocalConfig, estimate_local
 
 
-def run_local(prep: Prepared, cfg: LocalConfig, say: Callable[[str], None] = lambda _m: None) -> MethodOutput:
-    """Method I with fill (3.2); the captures are re-rendered with direct light only."""
+def run_local(prep: Prepared, cfg: LocalConfig, events: Emitter | None = None) -> MethodOutput:
+    """Method I with fill (3.2); the captures are re-rendered with direct light only (cancellable between them)."""
+    events = events or silent()
     wall = {}
     t0 = time.perf_counter()
 
@@ -39,10 +40,12 @@ def run_local(prep: Prepared, cfg: LocalConfig, say: Callable[[str], None] = lam
                         "saved_s": round(specular_fit_seconds(prep.obs, prep.images, prep.session.rig.sensor,
                                                               cfg, ~points), 4),
                         "saved_how": "timed sample: the full and the diffuse-only fit on 5% of the points, scaled up"})
+    events.check()
     t0 = time.perf_counter()
     maps, flags = fill_and_flag(prep, res.rho_d, res.rho_s, res.sigma, res.diffuse_state, res.specular_state,
                                 res.notes, cfg.window, cfg.sigma_default)
     wall["fill"] = time.perf_counter() - t0
+    events.check()
     t0 = time.perf_counter()
     predicted = render_direct(prep.obs, *at_points(prep, maps))
     wall["rerender"] = time.perf_counter() - t0

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from app.methods.events import Emitter, Stage
 from app.methods.prepared import MethodOutput, Prepared, at_points, captured_radiance, fill_and_flag
 from app.methods.radiosity import gap_test
 from estimation.core.metrics import image_error
@@ -93,19 +94,21 @@ def skipped_output(init: MethodOutput, init_name: str, why: str, wall: dict[str,
 
 
 def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict[str, MethodOutput],
-               say: Callable[[str], None], run_method: Callable[[str], MethodOutput],
+               events: Emitter, run_method: Callable[[str, Emitter], MethodOutput],
                available: list[str]) -> MethodOutput:
     """Method III: trace once, iterate (paper or joint), keep the best iterate per point, fill, re-render.
 
-    run_method(name) runs an earlier method when its output is not in `done` (its time is reported apart).
+    run_method(name, emitter) runs an earlier method when its output is not in `done` (its time is reported
+    apart). Its events: the initial method in the first 30% of its part of the run, tracing at 30%, iteration k
+    of at most n at 40% + 50% k / n (one event per iteration, with its relative error).
     """
     wall: dict[str, float] = {}
     t_start = time.perf_counter()
     init_name = initial_method(cfg, available)
     init = done.get(init_name)
     if init is None:
-        say(f"photon: initial values from method {init_name}")
-        init = run_method(init_name)
+        events.emit(Stage.INITIAL, f"photon: initial values from method {init_name}")
+        init = run_method(init_name, events.part(0.0, 0.3, init_name))
         wall["initial"] = time.perf_counter() - t_start
     t_start = time.perf_counter()
     states = point_states(prep, init.flags)
@@ -115,7 +118,8 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     if prep.obs.shadows_skipped:
         return skipped_output(init, init_name, "the surface has no concave vertex, so no point sees another: no "
                               "photon traced, the result is the initial method's", wall, extra)
-    say(f"photon: tracing {cfg.photons} photons per lamp for {len(prep.obs.lamps)} lamps")
+    events.emit(Stage.TRACING, f"photon: tracing {cfg.photons} photons per lamp for {len(prep.obs.lamps)} lamps",
+                at=0.3)
     model = photon_model(prep, cfg, params0)
     wall.update({k: round(v, 4) for k, v in model.seconds.items()})
     if not model.interreflection:
@@ -124,9 +128,9 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     t0 = time.perf_counter()
     res = estimate_photon(prep.obs, prep.images, prep.session.rig.sensor, model, params0,
                           states, cfg, local, prep.surface.shape, started=t_start,
-                          on_iteration=lambda k, err, _t: say(f"photon {cfg.variant} iteration {k}: relative error "
-                                                              f"{err:.5f}"))
+                          on_iteration=lambda k, err, _t: iteration_event(events, cfg, k, err))
     wall["photon_iterations"] = time.perf_counter() - t0
+    events.check()
     t0 = time.perf_counter()
     maps, flags = fill_and_flag(prep, res.rho_d, res.rho_s, res.sigma, res.diffuse_state, res.specular_state,
                                 res.notes, local.window, local.sigma_default)
@@ -135,6 +139,7 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     t0 = time.perf_counter()
     predicted = render_full(prep, model, at_points(prep, maps))
     wall["rerender"] = time.perf_counter() - t0
+    events.check()
     t0 = time.perf_counter()
     earlier = {k: render_full(prep, model, at_points(prep, v.maps)) for k, v in {**done, init_name: init}.items()
                if k != "photon"}
@@ -142,6 +147,17 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     wall["table3"] = time.perf_counter() - t0
     report = {**photon_report(cfg, init_name, model, res, extra), "table3": table}
     return MethodOutput(maps, flags, predicted, wall, report)
+
+
+def iteration_limit(cfg: PhotonConfig) -> int:
+    """The most iterations the variant runs (after iteration 0, the initial values)."""
+    return cfg.max_iterations if cfg.variant == "paper" else cfg.joint_iterations
+
+
+def iteration_event(events: Emitter, cfg: PhotonConfig, k: int, error: float) -> None:
+    """The event of iteration k: its relative error, placed at 40% + 50% k / limit of method III's part."""
+    events.emit(Stage.ITERATION, f"photon {cfg.variant} iteration {k}: relative error {error:.5f}",
+                at=0.4 + 0.5 * k / iteration_limit(cfg), iteration=k, error=error)
 
 
 TABLE3_RENDERER = ("every method's estimate rendered with all interreflections by method III's photon map (exact "

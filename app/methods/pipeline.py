@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 import tomllib
 from collections.abc import Callable, Sequence
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from app.configs import configs_dir
+from app.methods.events import Emitter, EstimationSink, Stage, emitter, silent
 from app.methods.local import run_local
 from app.methods.photon import forward_photon, run_photon
 from app.methods.prepared import MethodOutput, PipelineError, Prepared, captured_radiance, coverage, prepare
@@ -100,17 +102,17 @@ def parse_methods(text: str) -> list[str]:
     return list(dict.fromkeys(out))
 
 
-MethodFn = Callable[[Prepared, "EstimationConfig", dict[str, MethodOutput], Callable[[str], None]], MethodOutput]
+# A method: fn(prepared, cfg, outputs of the methods run before it, the emitter of its part of the run) -> output.
+MethodFn = Callable[[Prepared, "EstimationConfig", dict[str, MethodOutput], Emitter], MethodOutput]
 
 
-def _local(prep: Prepared, cfg: EstimationConfig, done: dict[str, MethodOutput],
-           say: Callable[[str], None]) -> MethodOutput:
-    return run_local(prep, cfg.local, say)
+def _local(prep: Prepared, cfg: EstimationConfig, done: dict[str, MethodOutput], events: Emitter) -> MethodOutput:
+    return run_local(prep, cfg.local, events)
 
 
 def _radiosity(prep: Prepared, cfg: EstimationConfig, done: dict[str, MethodOutput],
-               say: Callable[[str], None]) -> MethodOutput:
-    return run_radiosity(prep, cfg.radiosity, cfg.local, done, say)
+               events: Emitter) -> MethodOutput:
+    return run_radiosity(prep, cfg.radiosity, cfg.local, done, events)
 
 
 def _radiosity_forward(prep: Prepared, maps: dict[str, np.ndarray], cfg: EstimationConfig) -> np.ndarray:
@@ -127,10 +129,10 @@ FORWARD_MODELS: dict[str, ForwardFn] = {"radiosity": _radiosity_forward}
 METHODS: dict[str, MethodFn] = {"local": _local, "radiosity": _radiosity}
 
 
-def _photon(prep: Prepared, cfg: EstimationConfig, done: dict[str, MethodOutput],
-            say: Callable[[str], None]) -> MethodOutput:
+def _photon(prep: Prepared, cfg: EstimationConfig, done: dict[str, MethodOutput], events: Emitter) -> MethodOutput:
     earlier = [m for m in METHODS if m != "photon"]
-    return run_photon(prep, cfg.photon, cfg.local, done, say, lambda name: METHODS[name](prep, cfg, done, say), earlier)
+    return run_photon(prep, cfg.photon, cfg.local, done, events,
+                      lambda name, part: METHODS[name](prep, cfg, done, part), earlier)
 
 
 def _photon_forward(prep: Prepared, maps: dict[str, np.ndarray], cfg: EstimationConfig) -> np.ndarray:
@@ -165,9 +167,9 @@ def _timed_method(prep: Prepared, method: str, cfg: EstimationConfig, before: Se
     """Seconds of one method on prep, after the methods that ran before it in the real run (untimed)."""
     done: dict[str, MethodOutput] = {}
     for name in before:
-        done[name] = METHODS[name](prep, cfg, done, lambda _m: None)
+        done[name] = METHODS[name](prep, cfg, done, silent())
     t0 = time.perf_counter()
-    METHODS[method](prep, cfg, done, lambda _m: None)
+    METHODS[method](prep, cfg, done, silent())
     return time.perf_counter() - t0
 
 
@@ -240,27 +242,33 @@ def skip_savings(prep: Prepared, method: str, cfg: EstimationConfig, own: list[d
     return out
 
 
-def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationConfig,
-                     progress: Callable[[str], None] | None = None, prune: bool = True,
-                     savings: bool = True) -> dict[str, dict]:
+def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationConfig, *,
+                     events: EstimationSink | None = None, cancel: threading.Event | None = None,
+                     prune: bool = True, savings: bool = True) -> dict[str, dict]:
     """Run the methods on a session, write results/<method>/ and return their reports.
 
+    events receives an EstimationEvent per stage (and per iteration of an iterative method), in order, the last
+    one DONE (app/methods/events.py). Setting cancel stops the run at its next event or between stages with
+    EstimationCancelled; the method it was in writes no results (those finished before it keep theirs).
     prune leaves out what the scene does not need (app/methods/prepared.py, app/methods/local.py, the methods' own
     skips); prune=False runs the full path. With savings, a skip a method reports without its time saved is
     timed on a pixel subsample of the session's full path (app/methods/savings.py).
     """
-    say = progress or (lambda _msg: None)
+    em = emitter(events, cancel)
+    parts = 1 + len(methods)                         # the observation geometry, then each method: equal parts
     t_all = time.perf_counter()
-    say("observation geometry")
+    em.part(0.0, 1 / parts).emit(Stage.GEOMETRY, "observation geometry")
     prep = prepare(session, prune=prune)
     reports: dict[str, dict] = {}
     done: dict[str, MethodOutput] = {}
-    for method in methods:
+    for i, method in enumerate(methods):
         if method not in METHODS:
             raise PipelineError(f"method {method} is not available yet")
-        say(f"method {method}")
+        part = em.part((i + 1) / parts, (i + 2) / parts, method)
+        part.emit(Stage.METHOD, f"method {method}")
         t_m = time.perf_counter()
-        out = METHODS[method](prep, cfg, done, say)
+        out = METHODS[method](prep, cfg, done, part)
+        em.check()
         done[method] = out
         t0 = time.perf_counter()
         errors = evaluate(prep, out.maps, out.flags, out.predicted)
@@ -279,8 +287,9 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
             "skipped": skipped,
             "coverage": coverage(out.flags), **out.report, **errors,
         }
+        em.check()
         publish_results(session, method, out.maps, out.flags, report)
         session.log("estimated", method=method, wall_s=wall_s["total"])
         reports[method] = report
-    say(f"done in {time.perf_counter() - t_all:.1f} s")
+    em.done(f"done in {time.perf_counter() - t_all:.1f} s")
     return reports

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.methods.events import Emitter, Stage, silent
 from app.methods.local import run_local
 from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, state_map, to_maps
 from app.session import atomic
@@ -112,22 +113,22 @@ def scene_radiance(prep: Prepared, scene: RadiosityScene) -> np.ndarray:
 
 
 def as_method_one(prep: Prepared, local_cfg: LocalConfig, done: dict[str, MethodOutput], why: str,
-                  extra: dict, wall: dict[str, float], say: Callable[[str], None]) -> MethodOutput:
+                  extra: dict, wall: dict[str, float], events: Emitter) -> MethodOutput:
     """Method I's result (reused if it already ran on this session), reported as method II with the skip."""
-    base = done.get("local") or run_local(prep, local_cfg, say)
+    base = done.get("local") or run_local(prep, local_cfg, events)
     report = {"variant": local_cfg.variant, **extra,
               "skipped": [{"stage": "interreflection", "why": why}], "interreflection_skipped": True}
     return MethodOutput(base.maps, base.flags, base.predicted, {**wall, **base.wall_s}, report)
 
 
-def radiosity_setup(prep: Prepared, cfg: RadiosityConfig, say: Callable[[str], None], wall: dict[str, float]
+def radiosity_setup(prep: Prepared, cfg: RadiosityConfig, events: Emitter, wall: dict[str, float]
                     ) -> tuple[GridMesh, Patches, FormFactors, bool, str | None]:
     """The radiosity mesh, its patches and their form factors (from the cache when it holds them)."""
     t0 = time.perf_counter()
     mesh = radiosity_mesh(prep, cfg)
     patches = grid_patches(mesh)
     wall["patches"] = time.perf_counter() - t0
-    say(f"form factors: {patches.n} patches x {cfg.rays_per_patch} rays")
+    events.emit(Stage.FORM_FACTORS, f"form factors: {patches.n} patches x {cfg.rays_per_patch} rays", at=0.05)
     t0 = time.perf_counter()
     ff, cached, note = session_form_factors(prep, mesh, patches, cfg, cache_path(prep))
     wall["form_factors"] = time.perf_counter() - t0
@@ -184,8 +185,12 @@ def fill_function(prep: Prepared, window: int) -> Callable[[np.ndarray, np.ndarr
 
 
 def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, done: dict[str, MethodOutput],
-                  say: Callable[[str], None] = lambda _m: None) -> MethodOutput:
-    """Method II: form factors, eq. 9 through method I's rules, 4.3 specular, fill, forward radiosity re-render."""
+                  events: Emitter | None = None) -> MethodOutput:
+    """Method II: form factors, eq. 9 through method I's rules, 4.3 specular, fill, forward radiosity re-render.
+
+    Its events: form factors at 5% of its part of the run, interreflection at 50%, forward radiosity at 80%.
+    """
+    events = events or silent()
     wall: dict[str, float] = {}
     obs, rig = prep.obs, prep.session.rig
     if prep.prune and obs.shadows_skipped:
@@ -193,15 +198,15 @@ def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, 
                 "mass": 0.0}
         return as_method_one(prep, local_cfg, done, "the surface has no concave vertex (it is convex), so no patch "
                              "sees another and the form-factor mass is 0: no form factors cast, no interreflection "
-                             "computed, the result is method I's", {"form_factors": none}, wall, say)
-    mesh, patches, ff, cached, note = radiosity_setup(prep, cfg, say, wall)
+                             "computed, the result is method I's", {"form_factors": none}, wall, events)
+    mesh, patches, ff, cached, note = radiosity_setup(prep, cfg, events, wall)
     ff_report = {**form_factor_report(prep, cfg, patches, ff, cached, wall["form_factors"]),
                  **({"cache_error": note} if note else {})}
     if ff_report["mass"] < cfg.min_mass:   # pruned or not: no mass, no interreflection (issue 5)
         return as_method_one(prep, local_cfg, done, f"form-factor mass {ff_report['mass']:.2e} < radiosity.min_mass "
                              f"{cfg.min_mass:g}: no patch sees another, no interreflection computed, the result is "
-                             "method I's", {"form_factors": ff_report}, wall, say)
-    say("interreflection from the captures")
+                             "method I's", {"form_factors": ff_report}, wall, events)
+    events.emit(Stage.INTERREFLECTION, "interreflection from the captures", at=0.5)
     t0 = time.perf_counter()
     scene = radiosity_scene(mesh, obs, rig, patches, ff.matrix, cfg.r_max, cfg.per_column)
     inter = observed_interreflection(scene, scene_radiance(prep, scene), cfg)
@@ -214,7 +219,7 @@ def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, 
     maps, flags = fill_and_flag(prep, est.rho_d, est.rho_s, est.sigma, est.diffuse_state, est.specular_state,
                                 est.notes, local_cfg.window, local_cfg.sigma_default)
     wall["fill"] = time.perf_counter() - t0
-    say("forward radiosity")
+    events.emit(Stage.FORWARD, "forward radiosity", at=0.8)
     t0 = time.perf_counter()
     predicted, fwd = rerender(prep, scene, maps, cfg)
     flat = flags.reshape(-1)
@@ -237,6 +242,6 @@ def forward_radiosity(prep: Prepared, maps: dict[str, np.ndarray], cfg: Radiosit
     """Method II's forward model for `refscan report`: the prepared lamps re-rendered with interreflection."""
     if prep.obs.shadows_skipped:
         return render_direct(prep.obs, *at_points(prep, maps))
-    mesh, patches, ff, _, _ = radiosity_setup(prep, cfg, lambda _m: None, {})
+    mesh, patches, ff, _, _ = radiosity_setup(prep, cfg, silent(), {})
     scene = radiosity_scene(mesh, prep.obs, prep.session.rig, patches, ff.matrix, cfg.r_max, cfg.per_column)
     return rerender(prep, scene, maps, cfg)[0]
