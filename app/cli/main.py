@@ -14,7 +14,7 @@ from app.acquisition import planning, scan
 from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
 from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
-from app.cli.progress import ProgressBar
+from app.cli.progress import ProgressBar, event_lines
 from app.configs import rig_for
 from app.methods.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
 from app.quality import bench, bench_acquire, sweep
@@ -189,8 +189,7 @@ def cmd_estimate(a: argparse.Namespace) -> int:
     cfg = load_estimation_config(a.config)
     cfg = with_variant(cfg, a.variant)
     session = Session.open(a.session)
-    reports = estimate_session(session, methods, cfg, progress=None if a.json else
-                               lambda msg: print(f"estimate: {msg}", file=sys.stderr))
+    reports = estimate_session(session, methods, cfg, events=None if a.json else event_lines("estimate"))
     print(json.dumps(reports, indent=2) if a.json else format_reports(reports))
     return 0
 
@@ -222,8 +221,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
         print(planning.format_report(acquired.plan_report))
     print(format_info(Session.open(session.path).info()))
     from app.methods.pipeline import METHODS
-    reports = estimate_session(session, list(METHODS), load_estimation_config(),
-                               progress=lambda msg: print(f"demo: estimate: {msg}", file=sys.stderr))
+    reports = estimate_session(session, list(METHODS), load_estimation_config(), events=event_lines("demo: estimate"))
     from app.quality.report import format_outcome, write_report
     print("demo: writing the report", file=sys.stderr)
     outcome = write_report(session.path)

@@ -6,6 +6,8 @@ import sys
 import time
 from typing import TextIO
 
+from app.methods.events import EstimationEvent, EstimationSink
+
 
 class ProgressBar:
     """`with ProgressBar(total, label) as bar: bar.update(k, note)` draws a bar with the time remaining."""
@@ -40,3 +42,10 @@ class ProgressBar:
         elif done in (0, self.total) or note:
             self.stream.write(line + "\n")
         self.stream.flush()
+
+
+def event_lines(prefix: str, stream: TextIO | None = None) -> EstimationSink:
+    """An estimation event sink that writes each event's message as one line, `prefix: message` (stderr)."""
+    def show(event: EstimationEvent) -> None:
+        print(f"{prefix}: {event.message}", file=stream if stream is not None else sys.stderr, flush=True)
+    return show

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from app.cli.progress import ProgressBar
+from app.cli.progress import ProgressBar, event_lines
 from app.methods.pipeline import estimation_config_data, load_estimation_config, parse_methods, with_variant
 
 
@@ -40,7 +40,8 @@ def cmd_report(a: argparse.Namespace) -> int:
     """refscan report."""
     from app.quality.report import format_outcome, write_report
 
-    print(format_outcome(write_report(a.session, a.out, load_estimation_config(a.config))))
+    outcome = write_report(a.session, a.out, load_estimation_config(a.config), events=event_lines("report"))
+    print(format_outcome(outcome))
     return 0
 
 

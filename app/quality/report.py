@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from app.methods.events import EstimationSink, Stage, emitter
 from app.methods.forward import forward_name, predict, prepared_for, usable_values
 from app.methods.pipeline import EstimationConfig, load_estimation_config
 from app.methods.prepared import PipelineError
@@ -310,24 +311,43 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
 # ---------------------------------------------------------------- the command
 
 
+def expected_figures(session: Session, results: list[MethodResult]) -> int:
+    """How many figures write_report draws for these results (for its progress fraction)."""
+    if not results:
+        return 0
+    curves = sum(1 for r in results if iteration_series(r.report.get("iterations")))
+    held = any(p in session.captured_lamps() for p in session.held_out)
+    return 4 + len(results) + curves + int(held)
+
+
 def write_report(session_path: str | Path, out: str | Path | None = None,
-                 cfg: EstimationConfig | None = None) -> ReportOutcome:
-    """Write report.md, summary.json and the figures for a session's recorded results."""
+                 cfg: EstimationConfig | None = None, *, events: EstimationSink | None = None) -> ReportOutcome:
+    """Write report.md, summary.json and the figures for a session's recorded results.
+
+    events receives the report's stages as EstimationEvents (stage REPORT, the last one DONE): reading the
+    results at 0, the held-out predictions at 5%, each figure written at 10% + 85% of the figures done, the
+    summary and report.md at 95%.
+    """
+    em = emitter(events)
+    em.emit(Stage.REPORT, "reading the results")
     session = Session.open(session_path)
     folder = report_dir(session, out)
     folder.mkdir(parents=True, exist_ok=True)
     cfg = cfg or load_estimation_config()
     results = load_results(session)
     truth = session.read_truth()
+    em.emit(Stage.REPORT, "held-out lamps", at=0.05)
     held = heldout(session, results, cfg)
     figs: dict[str, str] = {}
     notes: dict[str, str] = {}
     written: list[Path] = []
+    n_figures = max(1, expected_figures(session, results))
 
     def emit(key: str, fig: Figure, note: str) -> None:
         name = f"fig_{key}.png"
         written.append(save_figure(fig, folder / name))
         figs[key], notes[key] = name, note
+        em.emit(Stage.REPORT, f"wrote {name}", at=0.1 + 0.85 * len(written) / n_figures)
 
     if results:
         emit("wall_time", wall_figure({r.name: r.report.get("wall_s", {}) for r in results}),
@@ -389,9 +409,11 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
                                                if r.name == "photon" and r.report.get("table3")), None),
                "wall_s": {r.name: r.report.get("wall_s") for r in results},
                "skipped": {r.name: r.report.get("skipped", []) for r in results}}
+    em.emit(Stage.REPORT, "summary.json and report.md", at=0.95)
     atomic.write_text(folder / "summary.json", json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")
     md = folder / "report.md"
     atomic.write_text(md, markdown(session, results, held, figs, notes))
+    em.done(f"wrote {md}")
     return ReportOutcome(md, tuple(written), summary)
 
 

@@ -8,6 +8,7 @@ import pytest
 
 from app.acquisition.simulate import SimOptions, simulate_session
 from app.cli.main import main
+from app.methods.events import Stage
 from app.methods.pipeline import METHODS, estimate_session, estimation_config_from_dict
 from app.quality.report import write_report
 from app.session.store import Session
@@ -53,6 +54,16 @@ def test_report_has_every_section_and_figure_and_touches_no_recorded_file(sessio
         assert f"]({p.name})" in md
     assert md.count("Normalis") + md.count("normalis") + md.count("divided by") >= 1
     assert not any(p.name.startswith(".") for p in out.path.parent.iterdir())       # no temp files left
+
+
+def test_the_report_sends_its_stages_as_events_one_per_figure_ending_done(session, tmp_path):
+    seen = []
+    out = write_report(session.path, tmp_path / "r", estimation_config_from_dict(FAST), events=seen.append)
+    assert {e.stage for e in seen[:-1]} == {Stage.REPORT} and seen[-1].final
+    assert [e.message for e in seen if e.message.startswith("wrote fig_")] == [f"wrote {p.name}" for p in out.figures]
+    fractions = [e.fraction for e in seen]
+    assert all(b >= a for a, b in zip(fractions, fractions[1:], strict=False)) and fractions[-1] == 1.0
+    assert max(fractions[:-1]) <= 0.95
 
 
 def test_held_out_errors_are_finite_and_scale_invariant_psnr_is_not_worse(session):
