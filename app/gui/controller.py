@@ -36,7 +36,7 @@ from app.gui.views.plan_view import PlanView
 from app.gui.views.range_view import RangeView
 from app.gui.views.relight_view import RelightView
 from app.gui.views.results_view import ResultsView
-from app.gui.workers import Aborted, Callbacks, Report, TaskRunner
+from app.gui.workers import Callbacks, Report, TaskRunner
 from app.methods.pipeline import METHODS, estimate_session
 from app.methods.relight import RigLampRender, Surface, has_forward_model, render_rig_lamp, session_surface
 from app.session.store import Session
@@ -486,11 +486,7 @@ class Controller(QObject):
         path = self.session_path
 
         def work(report: Report, abort: threading.Event) -> dict:
-            def say(message: str) -> None:
-                if abort.is_set():
-                    raise Aborted("estimation aborted by the operator")
-                report(message)
-            return estimate_session(Session.open(path), methods, cfg, progress=say)
+            return estimate_session(Session.open(path), methods, cfg, events=report, cancel=abort)
 
         self.v.estimate.begin()
         self.results_method = methods[-1] if methods else None

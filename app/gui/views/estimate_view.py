@@ -4,8 +4,6 @@ the error-against-run-time table and chart of the methods run."""
 from __future__ import annotations
 
 import dataclasses
-import re
-import time
 
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
@@ -30,18 +28,11 @@ from PySide6.QtWidgets import (
 from app.gui.figures import draw_estimates
 from app.gui.knobs import KnobForm
 from app.gui.plot_canvas import PlotCanvas
+from app.methods.events import EstimationEvent
 
 KNOWN_METHODS = (("local", "I local (3)"), ("radiosity", "II radiosity (4)"), ("photon", "III photon mapping (5)"))
-ITERATION = re.compile(r"iteration\s+(\d+)\b.*?(?:error|objective|eq\.?\s*14)\D*?([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)",
-                       re.IGNORECASE)
 COLUMNS = ("method", "variant", "run time s", "image error mean", "image error var", "rel. RMSE", "rho_d err",
            "rho_s err", "sigma err", "estimated")
-
-
-def parse_iteration(message: str) -> tuple[int, float] | None:
-    """(iteration, error) from a progress message such as 'iteration 3: error 0.0123', else None."""
-    m = ITERATION.search(message)
-    return (int(m.group(1)), float(m.group(2))) if m else None
 
 
 def _pct(x: float | None) -> str:
@@ -89,7 +80,7 @@ class EstimateView(QWidget):
         self.canvas = PlotCanvas(12, 3.6)
         self._live: list[dict] = []
         self._reports: dict[str, dict] = {}
-        self._t0 = 0.0
+        self._fraction: float | None = None
         self._layout(methods)
         self.canvas.show_figure(lambda fig: draw_estimates(fig, {}))
         self.set_state(False, False)
@@ -180,23 +171,32 @@ class EstimateView(QWidget):
         """Run while idle with a captured session; Abort while running."""
         self.run_button.setEnabled(can_run and not running)
         self.abort_button.setEnabled(running)
+        if running and self._fraction is not None:
+            self._show_fraction(self._fraction)
+            return
         self.busy.setRange(0, 0 if running else 1)
         self.busy.setFormat("running…" if running else "idle")
 
+    def _show_fraction(self, fraction: float) -> None:
+        """The progress bar at a share of the run done."""
+        self.busy.setRange(0, 1000)
+        self.busy.setValue(round(1000 * fraction))
+        self.busy.setFormat(f"{100 * fraction:.0f}%")
+
     def begin(self) -> None:
-        """A run starts: clear the stage list and the live curve."""
+        """A run starts: clear the stage list, the live curve and the progress bar."""
         self.stages.clear()
         self._live = []
-        self._t0 = time.monotonic()
+        self._fraction = None
 
-    def on_progress(self, message: str) -> None:
-        """A pipeline progress message: a stage line, and a point on the live curve for an iteration."""
-        t = time.monotonic() - self._t0
-        self.stages.addItem(f"{t:7.2f}  {message}")
+    def on_progress(self, event: EstimationEvent) -> None:
+        """An estimation event: a stage line, the progress bar, and a point on the live curve for an iteration."""
+        self.stages.addItem(f"{event.elapsed_s:7.2f}  {event.message}")
         self.stages.scrollToBottom()
-        it = parse_iteration(message)
-        if it is not None:
-            self._live.append({"iteration": it[0], "error": it[1], "elapsed_s": t})
+        self._fraction = event.fraction
+        self._show_fraction(event.fraction)
+        if event.iteration is not None and event.error is not None:
+            self._live.append({"iteration": event.iteration, "error": event.error, "elapsed_s": event.elapsed_s})
             self.canvas.show_figure(lambda fig: draw_estimates(fig, self._reports, self._live))
 
     def show_reports(self, reports: dict[str, dict]) -> None:

@@ -100,3 +100,16 @@ def test_recorded_session_opens_where_it_stands_and_re_estimates(qtbot, make_win
     assert w.views.results.method_combo.currentText() == "local"
     assert float(w.views.estimate.table.item(0, 2).text()) == round(report["wall_s"]["total"], 2)
     assert np.isfinite(Session.open(s.path).read_results("local").params["rho_d"]).any()
+
+
+def test_the_stages_of_a_run_stay_listed_after_it_ends(qtbot, make_window, idle, tmp_path):
+    s = simulate_session(tmp_path / "rec", "sphere", [0, 5, 17, 29, 41], RigConfig(n_rows=SIZE, n_cols=SIZE),
+                         SimOptions(spp=1, bounces=0, noise="none", seed=2))
+    w = make_window()
+    w.controller.open_session(s.path)
+    idle(w)
+    click(qtbot, w.views.estimate.run_button)
+    idle(w)
+    stages = w.views.estimate.stages
+    lines = [stages.item(i).text().split(maxsplit=1)[1] for i in range(stages.count())]
+    assert lines[:2] == ["observation geometry", "method local"] and lines[-1].startswith("done in "), lines

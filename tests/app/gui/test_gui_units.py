@@ -1,4 +1,4 @@
-"""The GUI's small pure helpers: checklist, time remaining, iteration messages, readable errors, tone mapping."""
+"""The GUI's small pure helpers: checklist, time remaining, iteration curves, readable errors, tone mapping."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from app.gui.figures import iteration_series
 from app.gui.imaging import auto_exposure, tone_map
 from app.gui.steps import next_step, session_steps
 from app.gui.views.capture_view import remaining_seconds
-from app.gui.views.estimate_view import parse_iteration
 from app.gui.workers import Aborted, readable
 from drivers.errors import DeviceFault
 
@@ -34,13 +33,6 @@ def test_a_finished_session_is_complete():
 def test_time_remaining_counts_only_this_run_s_captures():
     assert remaining_seconds(10.0, k=7, n=12, k0=2, percent=0) == pytest.approx(10.0)   # 5 done in 10 s, 5 left
     assert remaining_seconds(1.0, k=2, n=12, k0=2, percent=0) is None
-
-
-def test_iteration_messages_are_parsed_for_the_live_curve():
-    assert parse_iteration("photon joint iteration 3: relative error 0.09536") == (3, 0.09536)
-    assert parse_iteration("photon: iteration 3/50: error 0.0123 (eq. 14)") == (3, 0.0123)
-    assert parse_iteration("iteration 12 objective=1.5e-3") == (12, 0.0015)
-    assert parse_iteration("form factors: 400 patches") is None
 
 
 def test_iteration_records_with_any_key_names_give_a_curve():

@@ -10,6 +10,9 @@ from PySide6.QtCore import Qt
 from PySide6.QtGui import QImage
 
 from app.cli.main import main
+from app.gui.views.estimate_view import EstimateView
+from app.methods.events import EstimationEvent, Stage
+from app.methods.pipeline import METHODS, load_estimation_config
 from app.session.store import Session
 
 
@@ -19,6 +22,39 @@ def opened(make_window, idle, path):
     w.controller.open_session(path)
     idle(w)
     return w
+
+
+def estimate_view(qtbot) -> EstimateView:
+    """An estimation view fed the events of a short method III run (two iterations)."""
+    view = EstimateView(load_estimation_config(), list(METHODS))
+    qtbot.addWidget(view)
+    view.begin()
+    for event in (EstimationEvent(Stage.METHOD, "method photon", 0.5, 1.25, "photon"),
+                  EstimationEvent(Stage.ITERATION, "photon joint iteration 0: relative error 0.20000", 0.7, 2.5,
+                                  "photon", 0, 0.2),
+                  EstimationEvent(Stage.ITERATION, "photon joint iteration 1: relative error 0.10000", 0.95, 4.0,
+                                  "photon", 1, 0.1)):
+        view.on_progress(event)
+    return view
+
+
+def test_iteration_events_draw_the_live_curve(qtbot):
+    view = estimate_view(qtbot)
+    assert view.live_points == [{"iteration": 0, "error": 0.2, "elapsed_s": 2.5},
+                                {"iteration": 1, "error": 0.1, "elapsed_s": 4.0}]
+
+
+def test_each_event_is_a_stage_line_with_its_elapsed_time(qtbot):
+    view = estimate_view(qtbot)
+    lines = [view.stages.item(i).text() for i in range(view.stages.count())]
+    assert lines == ["   1.25  method photon", "   2.50  photon joint iteration 0: relative error 0.20000",
+                     "   4.00  photon joint iteration 1: relative error 0.10000"]
+
+
+def test_the_progress_bar_shows_the_event_s_fraction_while_running(qtbot):
+    view = estimate_view(qtbot)
+    view.set_state(True, False)
+    assert view.busy.maximum() == 1000 and view.busy.value() == 950
 
 
 def test_clicking_a_lamp_adds_it_and_the_coverage_updates_until_saved(qtbot, make_window, idle, estimated_session):
