@@ -1,4 +1,5 @@
-"""The plan view edits by clicking, the re-light view follows the light, the screenshot command writes each view."""
+"""The plan view edits by clicking, the estimation view draws its events, the re-light view follows the light, the
+screenshot command writes each view."""
 
 from __future__ import annotations
 
