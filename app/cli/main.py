@@ -17,8 +17,9 @@ from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
 from app.configs import rig_for
-from app.methods.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
+from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
 from app.quality import bench, bench_acquire, sweep
+from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
 from sim.scenes import SCENE_NAMES
@@ -221,9 +222,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     if acquired.plan_report is not None:
         print(planning.format_report(acquired.plan_report))
     print(format_info(Session.open(session.path).info()))
-    from app.methods.pipeline import METHODS
     reports = estimate_session(session, list(METHODS), load_estimation_config(), events=event_lines("demo: estimate"))
-    from app.quality.report import format_outcome, write_report
     print("demo: writing the report", file=sys.stderr)
     outcome = write_report(session.path)
     print(format_reports(reports))
@@ -233,7 +232,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 def cmd_gui(a: argparse.Namespace) -> int:
     """refscan gui (imports Qt only when asked)."""
-    from app.gui.launch import run
+    from app.gui.launch import run  # lazy: Qt (PySide6) is loaded only when the GUI is asked for
 
     if a.lab is not None:
         load_lab(a.lab)   # a bad lab file is a one-line error (exit 2) before any window opens

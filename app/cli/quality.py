@@ -7,7 +7,16 @@ import json
 import sys
 
 from app.cli.progress import ProgressBar, event_lines
-from app.methods.pipeline import estimation_config_data, load_estimation_config, parse_methods, with_variant
+from app.methods.pipeline import (
+    METHODS,
+    estimation_config_data,
+    load_estimation_config,
+    parse_methods,
+    with_variant,
+)
+from app.quality.reestimate import format_summary, run_dask, run_pool, session_paths
+from app.quality.report import format_outcome, write_report
+from app.quality.stress import cases, run_stress
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -38,8 +47,6 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def cmd_report(a: argparse.Namespace) -> int:
     """refscan report."""
-    from app.quality.report import format_outcome, write_report
-
     outcome = write_report(a.session, a.out, load_estimation_config(a.config), events=event_lines("report"))
     print(format_outcome(outcome))
     return 0
@@ -47,8 +54,6 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 def cmd_stress(a: argparse.Namespace) -> int:
     """refscan stress: 0 when every case passes, 1 otherwise."""
-    from app.quality.stress import cases, run_stress
-
     known = [c.name for c in cases()]
     bad = [n for n in a.case or [] if n not in known]
     if bad:
@@ -69,8 +74,6 @@ def cmd_stress(a: argparse.Namespace) -> int:
 
 def cmd_reestimate(a: argparse.Namespace) -> int:
     """refscan reestimate: 0 when every session was re-estimated, 1 when some failed."""
-    from app.quality.reestimate import format_summary, run_dask, run_pool, session_paths
-
     methods = parse_methods(a.methods) if a.methods else _registered()
     config = estimation_config_data(a.config)
     with_variant(load_estimation_config(a.config), a.variant)           # a bad config fails here, not on workers
@@ -94,8 +97,6 @@ def cmd_reestimate(a: argparse.Namespace) -> int:
 
 def _registered() -> list[str]:
     """Every registered method, in the pipeline's order."""
-    from app.methods.pipeline import METHODS
-
     return list(METHODS)
 
 
