@@ -38,7 +38,7 @@ from app.gui.views.relight_view import RelightView
 from app.gui.views.results_view import ResultsView
 from app.gui.workers import Callbacks, Report, TaskRunner
 from app.methods.pipeline import METHODS, estimate_session
-from app.methods.relight import RigLampRender, Surface, has_forward_model, render_rig_lamp, session_surface
+from app.methods.relight import RelitSurface, RigLampRender, has_forward_model, render_rig_lamp, session_surface
 from app.session.store import Session
 
 log = logging.getLogger(__name__)
@@ -73,7 +73,7 @@ class Controller(QObject):
         self.plans: PlanPair | None = None
         self.shown_plan: PlanOutcome | None = None
         self.planner_cfg = load_planner_config()
-        self.surface: Surface | None = None
+        self.surface: RelitSurface | None = None
         self.exposure: float | None = None
         self.results_method: str | None = None
         self.closing = False
@@ -517,7 +517,7 @@ class Controller(QObject):
         self._start("re-light surface", lambda r, a: session_surface(open_session(path), method),
                     done=self._relight_ready)
 
-    def _relight_ready(self, surface: Surface) -> None:
+    def _relight_ready(self, surface: RelitSurface) -> None:
         """A surface to re-light: place the light and render (the exposure is set by the first frame)."""
         self.surface, self.exposure = surface, None
         self.v.relight.set_rig(surface.rig)

@@ -13,14 +13,14 @@ from PySide6.QtCore import QThread, Signal
 from PySide6.QtGui import QImage
 
 from app.gui.imaging import auto_exposure, to_qimage, tone_map
-from app.methods.relight import RelightScene, Surface, ViewSpec, render_relit, view_scene
+from app.methods.relight import RelightScene, RelitSurface, ViewSpec, render_relit, view_scene
 
 
 @dataclass(frozen=True)
 class FrameRequest:
     """What to render: surface, view, light, shadows or not, exposure scale (None = automatic) and offset."""
 
-    surface: Surface
+    surface: RelitSurface
     spec: ViewSpec
     light: np.ndarray
     shadows: bool
@@ -42,7 +42,7 @@ class RenderThread(QThread):
         self.times_ms: deque[float] = deque(maxlen=100)
         self.exposure: float | None = None
         self._scene: RelightScene | None = None
-        self._surface: Surface | None = None
+        self._surface: RelitSurface | None = None
 
     def request(self, req: FrameRequest) -> None:
         """Ask for a frame (replaces any request not started yet)."""

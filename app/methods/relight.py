@@ -29,7 +29,7 @@ VIEWS = ("front", "unwrapped")
 
 
 @dataclass(frozen=True)
-class Surface:
+class RelitSurface:
     """The scanned surface with the estimated parameters at its vertices, and a ray caster over it."""
 
     rig: RigConfig
@@ -69,7 +69,7 @@ class RelightScene:
     eps: float
 
 
-def relight_surface(range_image: np.ndarray, rig: RigConfig, params: dict[str, np.ndarray]) -> Surface:
+def relight_surface(range_image: np.ndarray, rig: RigConfig, params: dict[str, np.ndarray]) -> RelitSurface:
     """The grid mesh of a range image with a method's parameter maps sampled at its vertices."""
     mesh = range_to_mesh(range_image, rig)
     px = mesh.vertex_pixel
@@ -77,10 +77,10 @@ def relight_surface(range_image: np.ndarray, rig: RigConfig, params: dict[str, n
     sigma = np.asarray(params["sigma"], np.float64).reshape(-1)[px]
     caster = RayCaster(mesh.vertices, mesh.faces) if len(mesh.faces) else None
     scale = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 1.0
-    return Surface(rig, mesh, rho_d, rho_s, sigma, caster, surface_offset(scale) * 10)
+    return RelitSurface(rig, mesh, rho_d, rho_s, sigma, caster, surface_offset(scale) * 10)
 
 
-def session_surface(session: Session, method: str) -> Surface:
+def session_surface(session: Session, method: str) -> RelitSurface:
     """The re-lighting surface of a session's recorded results of one method."""
     return relight_surface(session.read_range(), session.rig, session.read_results(method).params)
 
@@ -91,7 +91,7 @@ def _usable(normals: np.ndarray, rho_d: np.ndarray, rho_s: np.ndarray, sigma: np
     return ok & (np.nan_to_num(sigma) > 0)
 
 
-def _scene(s: Surface, spec: ViewSpec, shape: tuple[int, int], pixels: np.ndarray, points: np.ndarray,
+def _scene(s: RelitSurface, spec: ViewSpec, shape: tuple[int, int], pixels: np.ndarray, points: np.ndarray,
            normals: np.ndarray, view: np.ndarray, rho_d: np.ndarray, rho_s: np.ndarray,
            sigma: np.ndarray) -> RelightScene:
     """A RelightScene of the usable points, in float32."""
@@ -103,7 +103,7 @@ def _scene(s: Surface, spec: ViewSpec, shape: tuple[int, int], pixels: np.ndarra
                         sigma[ok].astype(f32), s.caster, s.eps)
 
 
-def unwrapped_scene(s: Surface, spec: ViewSpec = ViewSpec("unwrapped")) -> RelightScene:
+def unwrapped_scene(s: RelitSurface, spec: ViewSpec = ViewSpec("unwrapped")) -> RelightScene:
     """Every vertex at its own pixel of the scan, seen from its column's camera (V = e_r)."""
     px = s.mesh.vertex_pixel
     view = view_vectors(s.rig).reshape(-1, 3)[px]
@@ -124,7 +124,7 @@ def front_rays(rig: RigConfig, azimuth_deg: float, size: int) -> tuple[np.ndarra
     return origins, dirs, np.broadcast_to(d, origins.shape)
 
 
-def front_scene(s: Surface, spec: ViewSpec) -> RelightScene:
+def front_scene(s: RelitSurface, spec: ViewSpec) -> RelightScene:
     """The visible points of an orthographic front view, parameters interpolated across each hit triangle."""
     size = spec.size
     origins, dirs, view = front_rays(s.rig, spec.azimuth_deg, size)
@@ -146,7 +146,7 @@ def front_scene(s: Surface, spec: ViewSpec) -> RelightScene:
                   interp(s.sigma))
 
 
-def view_scene(s: Surface, spec: ViewSpec) -> RelightScene:
+def view_scene(s: RelitSurface, spec: ViewSpec) -> RelightScene:
     """The scene of a view spec."""
     if spec.mode not in VIEWS:
         raise ValueError(f"re-light view {spec.mode!r}: choose one of {', '.join(VIEWS)}")
