@@ -17,6 +17,7 @@ from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar
 from app.configs import rig_for
 from app.methods.pipeline import estimate_session, load_estimation_config, parse_methods, with_variant
+from app.methods.report import MethodReport
 from app.quality import bench, bench_acquire, sweep
 from app.session.store import Session, software_version
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
@@ -155,7 +156,7 @@ def cmd_info(a: argparse.Namespace) -> int:
     return 0
 
 
-def format_reports(reports: dict[str, dict]) -> str:
+def format_reports(reports: dict[str, MethodReport]) -> str:
     """The error/time table of the methods run (Table 3 style image error, truth errors where known)."""
     head = (f"{'method':<10} {'wall s':>8} {'img mean':>9} {'img var':>9} {'rel RMSE':>9} "
             f"{'rho_d err':>9} {'rho_s err':>9} {'sigma err':>9} {'estimated':>9}")
@@ -165,16 +166,15 @@ def format_reports(reports: dict[str, dict]) -> str:
         return f"{100 * x:8.2f}%" if x is not None else f"{'-':>9}"
 
     for name, r in reports.items():
-        img = r["image_error"]
-        te = (r.get("truth_error") or {}).get("estimated") or {}
-        rel = [te.get(k, {}).get("mean_rel") for k in ("rho_d", "rho_s", "sigma")]
-        lines.append(f"{name:<10} {r['wall_s']['total']:8.2f} {img['mean']:9.3f} {img['variance']:9.3f} "
-                     f"{pct(img['relative_rmse'])} {pct(rel[0])} {pct(rel[1])} {pct(rel[2])} "
-                     f"{pct(r['coverage']['estimated'])}")
+        img = r.image_error
+        rel = [r.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")]
+        lines.append(f"{name:<10} {r.wall_s['total']:8.2f} {img.mean:9.3f} {img.variance:9.3f} "
+                     f"{pct(img.relative_rmse)} {pct(rel[0])} {pct(rel[1])} {pct(rel[2])} "
+                     f"{pct(r.coverage.estimated)}")
     lines.append("img mean/var: |captured - re-rendered| summed over RGB, 0-255 = each capture's 99.9th percentile;"
                  " re-rendered by each method's own forward model; parameter errors: mean relative, over estimated "
                  "pixels")
-    table = (reports.get("photon") or {}).get("table3")
+    table = reports["photon"].extra.get("table3") if "photon" in reports else None
     if table:
         lines += ["", "Table 3 as the paper: every method's estimate rendered with all interreflections by method "
                   "III's photon map", f"{'method':<10} {'img mean':>9} {'img var':>9} {'rel RMSE':>9}"]
@@ -191,7 +191,7 @@ def cmd_estimate(a: argparse.Namespace) -> int:
     session = Session.open(a.session)
     reports = estimate_session(session, methods, cfg, progress=None if a.json else
                                lambda msg: print(f"estimate: {msg}", file=sys.stderr))
-    print(json.dumps(reports, indent=2) if a.json else format_reports(reports))
+    print(json.dumps({m: r.to_json() for m, r in reports.items()}, indent=2) if a.json else format_reports(reports))
     return 0
 
 

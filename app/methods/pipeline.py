@@ -17,6 +17,7 @@ from app.methods.local import run_local
 from app.methods.photon import forward_photon, run_photon
 from app.methods.prepared import MethodOutput, PipelineError, Prepared, captured_radiance, coverage, prepare
 from app.methods.radiosity import forward_radiosity, run_radiosity
+from app.methods.report import Coverage, FullPathTimes, ImageError, MethodReport, SkippedStage, TruthError
 from app.methods.savings import method_seconds_on_sample
 from app.session.publish import publish_results
 from app.session.store import REPORT, RESULTS_DIR, Session
@@ -242,7 +243,7 @@ def skip_savings(prep: Prepared, method: str, cfg: EstimationConfig, own: list[d
 
 def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationConfig,
                      progress: Callable[[str], None] | None = None, prune: bool = True,
-                     savings: bool = True) -> dict[str, dict]:
+                     savings: bool = True) -> dict[str, MethodReport]:
     """Run the methods on a session, write results/<method>/ and return their reports.
 
     prune leaves out what the scene does not need (app/methods/prepared.py, app/methods/local.py, the methods' own
@@ -253,7 +254,7 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
     t_all = time.perf_counter()
     say("observation geometry")
     prep = prepare(session, prune=prune)
-    reports: dict[str, dict] = {}
+    reports: dict[str, MethodReport] = {}
     done: dict[str, MethodOutput] = {}
     for method in methods:
         if method not in METHODS:
@@ -272,14 +273,16 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
         measured = full_path_times(wall_s) if not prune else recorded_full_path(session, method, lamps, size)
         skipped = skip_savings(prep, method, cfg, out.report.pop("skipped", []), wall_s["method_total"], savings,
                                [m for m in done if m != method], measured)
-        report = {
-            "method": method, "session": str(session.path), "size": size,
-            "lamps": lamps, "wall_s": wall_s, "shadow_rays": prep.obs.shadow_rays,
-            "pruned": prune, "full_path": measured, "dropped_lamps": list(prep.dropped_lamps),
-            "skipped": skipped,
-            "coverage": coverage(out.flags), **out.report, **errors,
-        }
-        publish_results(session, method, out.maps, out.flags, report)
+        report = MethodReport(
+            method=method, session=str(session.path), size=(size[0], size[1]), lamps=tuple(lamps), wall_s=wall_s,
+            shadow_rays=prep.obs.shadow_rays, pruned=prune,
+            full_path=None if measured is None else FullPathTimes.from_json(measured),
+            dropped_lamps=tuple(prep.dropped_lamps), skipped=tuple(SkippedStage.from_json(e) for e in skipped),
+            coverage=Coverage.from_json(coverage(out.flags)), extra=out.report,
+            image_error=ImageError.from_json(errors["image_error"]),
+            truth_error=None if errors["truth_error"] is None else TruthError.from_json(errors["truth_error"]),
+        )
+        publish_results(session, method, out.maps, out.flags, report.to_json())
         session.log("estimated", method=method, wall_s=wall_s["total"])
         reports[method] = report
     say(f"done in {time.perf_counter() - t_all:.1f} s")
