@@ -9,6 +9,7 @@ import numpy as np
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.figure import Figure
 
+from app.methods.report import MethodReport
 from estimation.core.rig import RigConfig
 from estimation.core.states import STATE_NAMES, overall_state
 
@@ -90,35 +91,34 @@ def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, r
     fig.tight_layout()
 
 
-def _truth_rel(report: dict, name: str) -> float | None:
+def _truth_rel(report: MethodReport, name: str) -> float | None:
     """Mean relative error of a parameter against truth over estimated pixels, or None."""
-    te = (report.get("truth_error") or {}).get("estimated") or {}
-    value = (te.get(name) or {}).get("mean_rel")
+    value = report.truth_rel(name)
     return None if value is None else float(value)
 
 
-def _by_time(reports: dict[str, dict]) -> list[tuple[str, dict]]:
+def _by_time(reports: dict[str, MethodReport]) -> list[tuple[str, MethodReport]]:
     """The reports in order of run time."""
-    return sorted(reports.items(), key=lambda kv: kv[1]["wall_s"]["total"])
+    return sorted(reports.items(), key=lambda kv: kv[1].wall_s["total"])
 
 
-def draw_image_error(ax, reports: dict[str, dict]) -> None:
+def draw_image_error(ax, reports: dict[str, MethodReport]) -> None:
     """Table 3's image error of each method against its run time."""
     for name, r in _by_time(reports):
-        t, e = r["wall_s"]["total"], r["image_error"]["mean"]
+        t, e = r.wall_s["total"], r.image_error.mean
         ax.plot([t], [e], "o", ms=8)
         ax.annotate(name, (t, e), textcoords="offset points", xytext=(6, 4), fontsize=9)
     ax.set_xlabel("run time (s)")
     ax.set_ylabel("mean |captured - re-rendered|\n(RGB sum, 0-255 scale)")
     ax.set_title("image error against run time", fontsize=10)
-    t_max = max((r["wall_s"]["total"] for r in reports.values()), default=1.0)
-    e_max = max((r["image_error"]["mean"] for r in reports.values()), default=1.0)
+    t_max = max((r.wall_s["total"] for r in reports.values()), default=1.0)
+    e_max = max((r.image_error.mean for r in reports.values()), default=1.0)
     ax.set_xlim(-0.05 * t_max, 1.35 * t_max + 1e-3)
     ax.set_ylim(0, 1.25 * e_max + 1e-6)
     ax.grid(alpha=0.3)
 
 
-def draw_parameter_errors(ax, reports: dict[str, dict]) -> None:
+def draw_parameter_errors(ax, reports: dict[str, MethodReport]) -> None:
     """Mean relative errors against truth per method (ordered by run time), grouped bars."""
     rows = _by_time(reports)
     names = ("rho_d", "rho_s", "sigma")
@@ -129,7 +129,7 @@ def draw_parameter_errors(ax, reports: dict[str, dict]) -> None:
         heights = [100 * v if v is not None else 0.0 for v in vals]
         drawn |= any(v is not None for v in vals)
         ax.bar(x + (k - 1) * 0.26, heights, 0.26, label=p)
-    ax.set_xticks(x, [f"{n}\n{r['wall_s']['total']:.1f} s" for n, r in rows], fontsize=8)
+    ax.set_xticks(x, [f"{n}\n{r.wall_s['total']:.1f} s" for n, r in rows], fontsize=8)
     ax.set_xlabel("method (run time)")
     ax.set_ylabel("mean relative error against truth (%)")
     ax.set_title("parameter errors (simulated truth)", fontsize=10)
@@ -173,10 +173,10 @@ def draw_iterations(ax, curves: dict[str, Sequence[dict]]) -> None:
                 color="0.4")
 
 
-def draw_estimates(fig: Figure, reports: dict[str, dict], live: Sequence[dict] = ()) -> None:
+def draw_estimates(fig: Figure, reports: dict[str, MethodReport], live: Sequence[dict] = ()) -> None:
     """The iteration curve (live while method III runs), image error and parameter errors against run time."""
     a1, a2, a3 = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1, 1, 1.2]})
-    curves = {n: r["iterations"] for n, r in reports.items() if r.get("iterations")}
+    curves = {n: r.extra["iterations"] for n, r in reports.items() if r.extra.get("iterations")}
     draw_iterations(a1, {"running": live} if live else curves)
     if reports:
         draw_image_error(a2, reports)

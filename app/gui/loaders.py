@@ -10,7 +10,8 @@ import numpy as np
 from app.acquisition.planning import PlanOutcome, plan_range, replan
 from app.gui.imaging import auto_exposure, tone_map
 from app.gui.steps import Step, session_steps
-from app.session.store import Session
+from app.methods.report import MethodReport
+from app.session.store import REPORT, RESULTS_DIR, Session
 from estimation.core.rig import RigConfig
 from estimation.core.surface import range_to_mesh
 from estimation.planning.planner import PlannerConfig
@@ -38,7 +39,7 @@ class Snapshot:
     range_image: np.ndarray | None
     normals: np.ndarray | None
     thumbs: list[Thumb]
-    reports: dict[str, dict]
+    reports: dict[str, MethodReport]
     log: list[dict] = field(default_factory=list)
 
     @property
@@ -74,7 +75,8 @@ def snapshot(path: str | Path) -> Snapshot:
     if info["range"]:
         r = s.read_range()
         n = range_to_mesh(r, s.rig).pixel_normals()
-    reports = {m: s.read_results(m).report for m in info["results"]}
+    reports = {m: MethodReport.from_json(s.read_results(m).report, source=str(s.path / RESULTS_DIR / m / REPORT))
+               for m in info["results"]}
     return Snapshot(Path(path), info, session_steps(info), s.rig, r, n, [thumb(s, p) for p in _last_captures(s)],
                     reports, s.read_log()[-LOG_LINES:])
 

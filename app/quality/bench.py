@@ -12,6 +12,7 @@ from pathlib import Path
 
 from app.acquisition import planning
 from app.acquisition.simulate import SimOptions, simulate_session
+from app.methods.report import MethodReport
 from app.session.store import Session
 from estimation.core.rig import RigConfig
 from sim.render import Renderer, RenderSettings
@@ -162,49 +163,48 @@ def bench_estimate(rig: RigConfig, scene: str = "duck", size: int = 256, n_lamps
             key = str(count) if bins is None else f"{count}:{bins}"
             photon_runs[key] = [estimate_session(session, ["radiosity", "photon"], dataclasses.replace(
                 cfg, photon=ph))["photon"] for _ in range(repeat)]
-    out = {"scene": scene, "size": f"{size}x{size}", "lamps": runs[0][methods[0]]["lamps"], "repeat": repeat,
+    out = {"scene": scene, "size": f"{size}x{size}", "lamps": list(runs[0][methods[0]].lamps), "repeat": repeat,
            "simulate_s": round(sim_s, 2), "methods": {}}
     if sweep:
         out["radiosity_rays"] = {str(k): ray_sweep_entry(reps) for k, reps in sweep.items()}
     if photon_runs:
         out["photon_counts"] = {k: photon_sweep_entry(reps) for k, reps in photon_runs.items()}
-    table = (runs[0].get("photon") or {}).get("table3")
+    table = runs[0]["photon"].extra.get("table3") if "photon" in runs[0] else None
     if table:
         out["table3_photon_rendered"] = table["methods"]
     for m in methods:
-        stages = runs[0][m]["wall_s"]
-        med = {k: round(statistics.median(r[m]["wall_s"][k] for r in runs), 4) for k in stages}
+        stages = runs[0][m].wall_s
+        med = {k: round(statistics.median(r[m].wall_s[k] for r in runs), 4) for k in stages}
         rep = runs[0][m]
-        te = (rep.get("truth_error") or {}).get("estimated") or {}
+        img = rep.image_error
         out["methods"][m] = {
             "wall_s": med,
-            "image_error": {k: rep["image_error"][k] for k in ("mean", "variance", "relative_rmse")},
-            "truth_error_estimated": {k: te.get(k, {}).get("mean_rel") for k in ("rho_d", "rho_s", "sigma")},
-            "coverage": rep["coverage"],
+            "image_error": {"mean": img.mean, "variance": img.variance, "relative_rmse": img.relative_rmse},
+            "truth_error_estimated": {k: rep.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")},
+            "coverage": rep.coverage.to_json(),
         }
     return out
 
 
-def ray_sweep_entry(reports: list[dict]) -> dict:
+def ray_sweep_entry(reports: list[MethodReport]) -> dict:
     """Medians of method II's time (total, form factors) and its errors at one ray count."""
-    te = (reports[0].get("truth_error") or {}).get("estimated") or {}
-    return {"total_s": round(statistics.median(r["wall_s"]["total"] for r in reports), 3),
-            "form_factors_s": round(statistics.median(r["wall_s"]["form_factors"] for r in reports), 3),
-            "rays": reports[0]["form_factors"]["rays"],
-            "rho_d_mean_rel": te.get("rho_d", {}).get("mean_rel"),
-            "image_relative_rmse": reports[0]["image_error"]["relative_rmse"]}
+    return {"total_s": round(statistics.median(r.wall_s["total"] for r in reports), 3),
+            "form_factors_s": round(statistics.median(r.wall_s["form_factors"] for r in reports), 3),
+            "rays": reports[0].extra["form_factors"]["rays"],
+            "rho_d_mean_rel": reports[0].truth_rel("rho_d"),
+            "image_relative_rmse": reports[0].image_error.relative_rmse}
 
 
-def photon_sweep_entry(reports: list[dict]) -> dict:
+def photon_sweep_entry(reports: list[MethodReport]) -> dict:
     """Medians of method III's own time (tracing, iterations; its initial values come from II) and its errors."""
-    te = (reports[0].get("truth_error") or {}).get("estimated") or {}
-    own = [r["wall_s"]["method_total"] - r["wall_s"].get("initial", 0.0) for r in reports]
+    own = [r.wall_s["method_total"] - r.wall_s.get("initial", 0.0) for r in reports]
+    first = reports[0]
     return {"photon_s": round(statistics.median(own), 3),
-            "trace_s": round(statistics.median(r["wall_s"].get("photon_trace", 0.0) for r in reports), 3),
-            "iterations": reports[0].get("iterations_run", 0), "stored": reports[0].get("photons", {}).get("stored"),
-            "rho_d_mean_rel": te.get("rho_d", {}).get("mean_rel"),
-            "image_mean": reports[0]["image_error"]["mean"],
-            "image_relative_rmse": reports[0]["image_error"]["relative_rmse"]}
+            "trace_s": round(statistics.median(r.wall_s.get("photon_trace", 0.0) for r in reports), 3),
+            "iterations": first.extra.get("iterations_run", 0), "stored": first.extra.get("photons", {}).get("stored"),
+            "rho_d_mean_rel": first.truth_rel("rho_d"),
+            "image_mean": first.image_error.mean,
+            "image_relative_rmse": first.image_error.relative_rmse}
 
 
 def format_estimate(result: dict) -> str:

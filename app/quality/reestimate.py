@@ -28,9 +28,9 @@ def reestimate_one(session: str, methods: Sequence[str], config: dict, variant: 
         cfg = with_variant(estimation_config_from_dict(config), variant)
         reports = estimate_session(Session.open(session), list(methods), cfg, prune=prune, savings=False)
         return {"session": session, "ok": True, "seconds": round(time.perf_counter() - t0, 3),
-                "methods": {m: {"wall_s": r["wall_s"]["total"],
-                                "relative_rmse": (r.get("image_error") or {}).get("relative_rmse"),
-                                "image_mean": (r.get("image_error") or {}).get("mean")}
+                "methods": {m: {"wall_s": r.wall_s["total"],
+                                "relative_rmse": r.image_error.relative_rmse if r.image_error else None,
+                                "image_mean": r.image_error.mean if r.image_error else None}
                             for m, r in reports.items()}}
     except Exception as e:  # a failed session is reported, never raised into the pool or the cluster
         text = " ".join(str(e).split()) or type(e).__name__

@@ -19,6 +19,7 @@ from app.methods.forward import forward_name, predict, prepared_for, usable_valu
 from app.methods.pipeline import EstimationConfig, load_estimation_config
 from app.methods.prepared import PipelineError
 from app.methods.relight import ViewSpec, relight_surface, render_relit, view_scene
+from app.methods.report import PARAMETERS, ImageError, MethodReport
 from app.quality.figures import (
     difference_figure,
     iteration_figure,
@@ -30,7 +31,7 @@ from app.quality.figures import (
     wall_figure,
 )
 from app.session import atomic
-from app.session.store import CAPTURES_DIR, MANIFEST, RESULTS_DIR, Session
+from app.session.store import CAPTURES_DIR, MANIFEST, REPORT, RESULTS_DIR, Session
 from estimation.core.metrics import heldout_errors
 from estimation.core.states import (
     ESTIMATED,
@@ -53,7 +54,7 @@ class MethodResult:
     name: str
     params: dict[str, np.ndarray]
     flags: np.ndarray
-    report: dict
+    report: MethodReport
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,8 @@ def load_results(session: Session) -> list[MethodResult]:
     out = []
     for m in names:
         r = session.read_results(m)
-        out.append(MethodResult(m, r.params, r.flags, r.report))
+        report = MethodReport.from_json(r.report, source=str(session.path / RESULTS_DIR / m / REPORT))
+        out.append(MethodResult(m, r.params, r.flags, report))
     return out
 
 
@@ -182,13 +184,12 @@ def truth_rows(results: list[MethodResult], which: str) -> list[list[str]]:
     """Parameter-error table rows (mean relative / RMSE / n) over the 'estimated' or 'all' pixels."""
     rows = []
     for r in results:
-        te = (r.report.get("truth_error") or {}).get(which)
-        if not te:
+        if r.report.truth_error is None:
             continue
         cells = [r.name]
-        for k in ("rho_d", "rho_s", "sigma"):
-            e = te.get(k) or {}
-            cells += [_fmt(e.get("mean_rel"), pct=True), _fmt(e.get("rmse"), 4), str(e.get("n", 0))]
+        for k in PARAMETERS:
+            e = r.report.truth(k, which)
+            cells += [_fmt(e.mean_rel, pct=True), _fmt(e.rmse, 4), str(e.n)]
         rows.append(cells)
     return rows
 
@@ -197,19 +198,19 @@ def skipped_lines(results: list[MethodResult]) -> list[str]:
     """One bullet per skipped stage per method: what, why, the time saved and how it was found."""
     lines = []
     for r in results:
-        for e in r.report.get("skipped", []):
-            saved = e.get("saved_s")
-            how = e.get("saved_how", "not measured")
-            lines.append(f"- **{r.name}**: {e.get('stage')}: {e.get('why')}. Time saved: "
+        for e in r.report.skipped:
+            saved = e.saved_s
+            how = "not measured" if e.saved_how is None else e.saved_how
+            lines.append(f"- **{r.name}**: {e.stage}: {e.why}. Time saved: "
                          f"{_fmt(saved, 3) + ' s' if saved is not None else 'unknown'} ({how}).")
     return lines
 
 
 def convergence_lines(results: list[MethodResult]) -> list[str]:
-    """Every 'converged' statement in the methods' reports."""
+    """Every 'converged' statement in the methods' reports (their own fields; the common ones have none)."""
     lines = []
     for r in results:
-        for path, value in find_key(r.report, "converged"):
+        for path, value in find_key(r.report.extra, "converged"):
             lines.append(f"- **{r.name}**: {path} = {value}")
     return lines
 
@@ -233,7 +234,7 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
              notes: dict[str, str]) -> str:
     """The report text."""
     rig = session.rig
-    lamps = results[0].report.get("lamps", []) if results else []
+    lamps = results[0].report.lamps if results else ()
     out = [f"# refscan report: {session.object_name}", "",
            f"Session `{session.path}` ({rig.n_rows} x {rig.n_cols} pixels, scene {session.scene or '-'}); "
            f"captures used: {', '.join(map(str, lamps)) or '-'}; held out: "
@@ -250,17 +251,18 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
             "forward model at estimation time.", ""]
     rows = []
     for r in results:
-        img = r.report.get("image_error") or {}
-        w = r.report.get("wall_s") or {}
+        img = r.report.image_error or ImageError(None, None, None)
+        w = r.report.wall_s
         d_share, s_share = estimated_shares(r.flags)
-        rows.append([r.name, _fmt(img.get("mean"), 2), _fmt(img.get("variance"), 1),
-                     _fmt(img.get("relative_rmse"), pct=True), _fmt(d_share, pct=True), _fmt(s_share, pct=True),
+        rows.append([r.name, _fmt(img.mean, 2), _fmt(img.variance, 1),
+                     _fmt(img.relative_rmse, pct=True), _fmt(d_share, pct=True), _fmt(s_share, pct=True),
                      _fmt(w.get("method_total"), 2), _fmt(w.get("total"), 2)])
     out += [_table(["method", "mean", "variance", "relative RMSE", "rho_d estimated", "rho_s, sigma estimated",
                     "method s", "total s"], rows), "",
             "rho_d / rho_s, sigma estimated: share of surface pixels whose parameters come from their own "
             "observations (the rest are filled from neighbours, 3.2, or flagged not estimable).", ""]
-    common = next((r.report["table3"] for r in results if r.name == "photon" and r.report.get("table3")), None)
+    common = next((r.report.extra["table3"] for r in results if r.name == "photon" and r.report.extra.get("table3")),
+                  None)
     if common:
         out += ["### The same, every method rendered by one renderer (as the paper's Table 3)", "",
                 f"Rendered: {common['renderer']}. Method I's direct-only model can hide an albedo inflated by "
@@ -293,9 +295,9 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
     out += ["## Wall time per stage (s)", ""]
     stages: list[str] = []
     for r in results:
-        stages += [k for k in r.report.get("wall_s", {}) if k not in stages]
+        stages += [k for k in r.report.wall_s if k not in stages]
     out += [_table(["stage"] + [r.name for r in results],
-                   [[s] + [_fmt(r.report.get("wall_s", {}).get(s), 3) for r in results] for s in stages]), ""]
+                   [[s] + [_fmt(r.report.wall_s.get(s), 3) for r in results] for s in stages]), ""]
     lines = skipped_lines(results)
     out += ["## Stages left out", "", *(lines or ["- none"]), ""]
     conv = convergence_lines(results)
@@ -330,18 +332,17 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
         figs[key], notes[key] = name, note
 
     if results:
-        emit("wall_time", wall_figure({r.name: r.report.get("wall_s", {}) for r in results}),
+        emit("wall_time", wall_figure({r.name: r.report.wall_s for r in results}),
              "Wall time of each method's run, stacked by stage (seconds, as recorded in results/<method>/"
              "report.json wall_s; not normalised).")
-        points = {r.name: [(float(r.report["wall_s"]["total"]),
-                            100 * float(r.report["image_error"]["relative_rmse"]))]
-                  for r in results if (r.report.get("image_error") or {}).get("relative_rmse") is not None}
+        points = {r.name: [(float(r.report.wall_s["total"]), 100 * float(r.report.image_error.relative_rmse))]
+                  for r in results if r.report.image_error and r.report.image_error.relative_rmse is not None}
         emit("error_vs_time", pareto_figure(points, "relative RMSE of re-rendered captures (%)",
                                             "error against run time"),
              "Relative RMSE of the re-rendered captures (Table 3's last column, in %) against the total wall time "
              "of each method's run (s); not normalised.")
         for r in results:
-            series = iteration_series(r.report.get("iterations"))
+            series = iteration_series(r.report.extra.get("iterations"))
             if series:
                 emit(f"iterations_{r.name}", iteration_figure(r.name, series),
                      f"Fig. 24 style: the error measures {r.name} recorded per iteration (report.json "
@@ -354,7 +355,7 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
                  "rho_s: mean of its R, G, B, colour scale 0 to the 99.5th percentile of estimate and truth "
                  "together; sigma in radians, 0 to the 99.5th percentile of estimate and truth; state: the overall "
                  "state of each pixel's flags. White/blank: no surface. Row 0 (z_min) at the bottom.")
-        lamps = results[0].report.get("lamps") or session.captured_lamps()
+        lamps = results[0].report.lamps or session.captured_lamps()
         lamp = int(lamps[0])
         diffs, top = difference_images(session, results, lamp, cfg)
         emit("difference", difference_figure(session, diffs, lamp, f"captured - re-rendered, lamp {lamp} (used)"),
@@ -384,11 +385,12 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
              "of all panels), clipped to [0, 1], sRGB-encoded: panels are comparable across rows and columns.")
     summary = {"session": str(session.path), "methods": [r.name for r in results], "held_out": held,
                "figures": figs,
-               "table3": {r.name: r.report.get("image_error") for r in results},
-               "table3_photon_rendered": next((r.report["table3"]["methods"] for r in results
-                                               if r.name == "photon" and r.report.get("table3")), None),
-               "wall_s": {r.name: r.report.get("wall_s") for r in results},
-               "skipped": {r.name: r.report.get("skipped", []) for r in results}}
+               "table3": {r.name: None if r.report.image_error is None else r.report.image_error.to_json()
+                          for r in results},
+               "table3_photon_rendered": next((r.report.extra["table3"]["methods"] for r in results
+                                               if r.name == "photon" and r.report.extra.get("table3")), None),
+               "wall_s": {r.name: r.report.wall_s for r in results},
+               "skipped": {r.name: [e.to_json() for e in r.report.skipped] for r in results}}
     atomic.write_text(folder / "summary.json", json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")
     md = folder / "report.md"
     atomic.write_text(md, markdown(session, results, held, figs, notes))

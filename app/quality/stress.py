@@ -23,6 +23,7 @@ import trimesh
 
 from app.methods.pipeline import METHODS, EstimationConfig, estimate_session, with_variant
 from app.methods.prepared import prepare
+from app.methods.report import MethodReport
 from app.session.store import Results, Session
 from estimation.core.observe import T_BOTH
 from estimation.core.rig import RigConfig
@@ -216,12 +217,13 @@ def solver_problems(name: str, res: Results) -> tuple[list[str], list[str]]:
     """An interreflection method must say whether its solver converged (or that it skipped the solve)."""
     if name not in INTERREFLECTION_METHODS:
         return [], []
-    said = convergence(res.report)
-    if res.report.get("interreflection_skipped"):
+    own = MethodReport.from_json(res.report).extra       # the method's own fields say it (the common ones cannot)
+    said = convergence(own)
+    if own.get("interreflection_skipped"):
         return [], [f"{name}: interreflection skipped"]
     if said is not None:
         return [], [f"{name}: solver {'converged' if all(said) else 'did NOT converge (says so)'}"]
-    curve = iteration_statement(res.report)
+    curve = iteration_statement(own)
     if curve is not None:
         return [], [f"{name}: {curve}"]
     return [f"{name}: the report does not say whether its solver converged"], []
@@ -383,7 +385,7 @@ def judge_unmeasurable(session: Session, results: dict[str, Results]) -> tuple[b
     """No pixel specular-measurable: the specular fit is left out and no pixel claims an estimated lobe."""
     prep = prepare(session)
     measurable = int(prep.analysis.specular_measurable(min_tboth=1, use_signal=True).sum())
-    skipped = all(any(e["stage"].startswith("specular fit") for e in r.report.get("skipped", []))
+    skipped = all(any(e.stage.startswith("specular fit") for e in MethodReport.from_json(r.report).skipped)
                   for r in method_one(results).values())
     est = {n: int((specular_state(r.flags) == ESTIMATED).sum()) for n, r in results.items()}
     return measurable == 0 and skipped and not any(est.values()), (

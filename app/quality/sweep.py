@@ -7,6 +7,7 @@ import tempfile
 from pathlib import Path
 
 from app.methods.pipeline import METHODS, EstimationConfig, estimate_session, load_estimation_config
+from app.methods.report import MethodReport
 from app.quality.bench import simulated_bench_session
 from app.quality.figures import pareto_figure, save_figure
 from app.session.store import Session
@@ -30,12 +31,10 @@ def with_knob(cfg: EstimationConfig, section: str, knob: str, value: object) -> 
     return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **changes)})
 
 
-def _point(report: dict) -> dict:
+def _point(report: MethodReport) -> dict:
     """The figures of one run: wall seconds of the method and its errors."""
-    te = (report.get("truth_error") or {}).get("estimated") or {}
-    return {"method_s": report["wall_s"]["method_total"], "relative_rmse": report["image_error"]["relative_rmse"],
-            "image_mean": report["image_error"]["mean"],
-            "rho_d_err": (te.get("rho_d") or {}).get("mean_rel")}
+    return {"method_s": report.wall_s["method_total"], "relative_rmse": report.image_error.relative_rmse,
+            "image_mean": report.image_error.mean, "rho_d_err": report.truth_rel("rho_d")}
 
 
 def sweep_session(session: Session, cfg: EstimationConfig, methods: tuple[str, ...]) -> dict:

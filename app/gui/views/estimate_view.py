@@ -30,6 +30,7 @@ from PySide6.QtWidgets import (
 from app.gui.figures import draw_estimates
 from app.gui.knobs import KnobForm
 from app.gui.plot_canvas import PlotCanvas
+from app.methods.report import MethodReport
 
 KNOWN_METHODS = (("local", "I local (3)"), ("radiosity", "II radiosity (4)"), ("photon", "III photon mapping (5)"))
 ITERATION = re.compile(r"iteration\s+(\d+)\b.*?(?:error|objective|eq\.?\s*14)\D*?([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)",
@@ -49,14 +50,12 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
-def report_row(name: str, r: dict) -> list[str]:
+def report_row(name: str, r: MethodReport) -> list[str]:
     """One table row of a method's report (the columns of refscan estimate's table)."""
-    te = (r.get("truth_error") or {}).get("estimated") or {}
-    rel = [(te.get(k) or {}).get("mean_rel") for k in ("rho_d", "rho_s", "sigma")]
-    img = r["image_error"]
-    return [name, str(r.get("variant", "-")), f"{r['wall_s']['total']:.2f}", f"{img['mean']:.3f}",
-            f"{img['variance']:.3f}", _pct(img.get("relative_rmse")), *map(_pct, rel),
-            _pct(r["coverage"]["estimated"])]
+    rel = [r.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")]
+    img = r.image_error
+    return [name, str(r.extra.get("variant", "-")), f"{r.wall_s['total']:.2f}", f"{img.mean:.3f}",
+            f"{img.variance:.3f}", _pct(img.relative_rmse), *map(_pct, rel), _pct(r.coverage.estimated)]
 
 
 class EstimateView(QWidget):
@@ -199,7 +198,7 @@ class EstimateView(QWidget):
             self._live.append({"iteration": it[0], "error": it[1], "elapsed_s": t})
             self.canvas.show_figure(lambda fig: draw_estimates(fig, self._reports, self._live))
 
-    def show_reports(self, reports: dict[str, dict]) -> None:
+    def show_reports(self, reports: dict[str, MethodReport]) -> None:
         """The table, the error/time chart and the per-iteration curves of these reports."""
         self.table.setRowCount(len(reports))
         for i, (name, r) in enumerate(reports.items()):

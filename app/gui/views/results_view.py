@@ -8,22 +8,23 @@ from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QVBoxLayout, QWidg
 
 from app.gui.figures import draw_params
 from app.gui.plot_canvas import PlotCanvas
+from app.methods.report import MethodReport, ReportError
 from app.session.store import Results
 from estimation.core.rig import RigConfig
 from estimation.core.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state, specular_state
 
 
-def coverage_text(report: dict, flags: np.ndarray) -> str:
+def coverage_text(report: MethodReport, flags: np.ndarray) -> str:
     """How the pixels were determined, in one line: each parameter's own share, then the overall states."""
     surface = overall_state(flags) != NO_SURFACE
     n = max(int(surface.sum()), 1)
     d = int((surface & (diffuse_state(flags) == ESTIMATED)).sum()) / n
     sp = int((surface & (specular_state(flags) == ESTIMATED)).sum()) / n
-    c = report["coverage"]
+    c = report.coverage
     return (f"from own observations: rho_d {100 * d:.1f}%, rho_s and sigma {100 * sp:.1f}% of {n:,} surface pixels"
-            f" · overall (worse of the two): estimated {100 * c['estimated']:.1f}%, window-filled "
-            f"{100 * c['window_filled']:.1f}%, column-interpolated {100 * c['column_interpolated']:.1f}%, not "
-            f"estimable {100 * c['not_estimable']:.1f}% · run time {report['wall_s']['total']:.2f} s")
+            f" · overall (worse of the two): estimated {100 * c.estimated:.1f}%, window-filled "
+            f"{100 * c.window_filled:.1f}%, column-interpolated {100 * c.column_interpolated:.1f}%, not "
+            f"estimable {100 * c.not_estimable:.1f}% · run time {report.wall_s['total']:.2f} s")
 
 
 class ResultsView(QWidget):
@@ -64,7 +65,10 @@ class ResultsView(QWidget):
 
     def show_results(self, method: str, results: Results, rig: RigConfig) -> None:
         """Draw one method's maps."""
-        self.summary.setText(coverage_text(results.report, results.flags))
+        try:
+            self.summary.setText(coverage_text(MethodReport.from_json(results.report), results.flags))
+        except ReportError as e:
+            self.summary.setText(f"{method}: {e}")
         self.canvas.show_figure(lambda fig: draw_params(fig, results.params, results.flags, rig, method))
 
     def clear(self) -> None:
