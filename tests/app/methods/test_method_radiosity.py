@@ -78,14 +78,14 @@ def test_vfold_profile_is_flat_within_2_percent_where_method_one_is_many_times_o
 def test_vfold_report_accounts_for_form_factors_and_the_forward_solve(vfold):
     _, reports = vfold
     r = reports["radiosity"]
-    ff = r["form_factors"]
+    ff = r.extra["form_factors"]
     assert ff["rays"] == ff["rays_per_patch"] * ff["patches"] > 0 and ff["seconds"] > 0 and not ff["cached"]
     assert 0 < ff["mass"] < 1 and ff["max_row_sum"] <= 1
-    assert r["wall_s"]["form_factors"] > 0 and r["wall_s"]["interreflection"] > 0
-    sol = r["solver"]
+    assert r.wall_s["form_factors"] > 0 and r.wall_s["interreflection"] > 0
+    sol = r.extra["solver"]
     assert sol["converged"] and len(sol["iterations"]) == len(FOLD_LAMPS)
     assert sol["max_residual"] < 10 * sol["tol"] and sol["max_iterations"] >= 2
-    assert not r["interreflection_skipped"] and r["per_column"] == "model"
+    assert not r.extra["interreflection_skipped"] and r.extra["per_column"] == "model"
 
 
 def test_rerendering_with_diffuse_interreflection_matches_the_captures_better_than_direct_light(vfold):
@@ -95,28 +95,30 @@ def test_rerendering_with_diffuse_interreflection_matches_the_captures_better_th
     captured = prep.images / session.rig.sensor.gain
     usable = np.isfinite(prep.images).all(-1)
     direct = image_error(captured, render_direct(prep.obs, *at_points(prep, maps)), usable)["relative_rmse"]
-    assert reports["radiosity"]["image_error"]["relative_rmse"] < 0.8 * direct
+    assert reports["radiosity"].image_error.relative_rmse < 0.8 * direct
 
 
 def test_form_factors_are_cached_and_reused_on_re_estimation(groove, tmp_path):
     original, _, first = groove
-    assert (original.path / first["form_factors"]["file"]).is_file() and not first["form_factors"]["cached"]
+    ff = first.extra["form_factors"]
+    assert (original.path / ff["file"]).is_file() and not ff["cached"]
     shutil.copytree(original.path, tmp_path / "copy")
     session = Session.open(tmp_path / "copy")
     again = estimate_session(session, ["radiosity"], FAST, savings=False)["radiosity"]
-    assert again["form_factors"]["cached"] and again["form_factors"]["rays"] == 0
-    assert again["truth_error"] == first["truth_error"]
+    assert again.extra["form_factors"]["cached"] and again.extra["form_factors"]["rays"] == 0
+    assert again.truth_error == first.truth_error
     other = EstimationConfig(local=FAST.local, radiosity=RadiosityConfig(rays_per_patch=16))
-    assert not estimate_session(session, ["radiosity"], other, savings=False)["radiosity"]["form_factors"]["cached"]
+    changed = estimate_session(session, ["radiosity"], other, savings=False)["radiosity"]
+    assert not changed.extra["form_factors"]["cached"]
 
 
 def test_a_corrupt_form_factor_cache_is_recomputed(groove, tmp_path):
     original, _, first = groove
     shutil.copytree(original.path, tmp_path / "copy")
     session = Session.open(tmp_path / "copy")
-    (session.path / first["form_factors"]["file"]).write_bytes(b"not a zip file")
+    (session.path / first.extra["form_factors"]["file"]).write_bytes(b"not a zip file")
     again = estimate_session(session, ["radiosity"], FAST, savings=False)["radiosity"]
-    assert not again["form_factors"]["cached"] and again["truth_error"] == first["truth_error"]
+    assert not again.extra["form_factors"]["cached"] and again.truth_error == first.truth_error
 
 
 def test_vfold_glossy_is_still_overestimated_near_the_fold(glossy):
@@ -130,7 +132,7 @@ def test_vfold_glossy_is_still_overestimated_near_the_fold(glossy):
     assert bias_near > 0.10                      # measured: about +0.19 with these captures
     assert bias_near > bias_far                  # growing towards the fold
     assert bias_near < err1[np.abs(z1 - 0.15) < 0.03].mean()    # but the diffuse part is removed
-    assert "specular interreflection" in reports["radiosity"]["not_modelled"]
+    assert "specular interreflection" in reports["radiosity"].extra["not_modelled"]
 
 
 def test_stiff_white_groove_stays_finite_reports_the_solve_and_flags_what_it_cannot_trust(groove):
@@ -139,8 +141,8 @@ def test_stiff_white_groove_stays_finite_reports_the_solve_and_flags_what_it_can
     surface = np.isfinite(s.read_range())
     for name in ("rho_d", "rho_s", "sigma"):
         assert np.isfinite(res.params[name][surface]).all()
-    assert r["interreflection"]["indirect_to_direct"]["median"] > 1.0     # interreflection dominates
-    sol = r["solver"]
+    assert r.extra["interreflection"]["indirect_to_direct"]["median"] > 1.0     # interreflection dominates
+    sol = r.extra["solver"]
     assert all(k > 0 for k in sol["iterations"]) and np.isfinite(sol["max_residual"])
     flagged = (res.flags & NOTE_DIVERGED) > 0
     assert sol["untrusted_points"] > 0 and flagged.sum() == sol["untrusted_points"]
@@ -154,8 +156,8 @@ def test_convex_scene_skips_interreflection_and_equals_method_one(root):
                                                                                          noise="default", seed=1))
     reports = estimate_session(s, ["local", "radiosity"], CFG, savings=False)
     r = reports["radiosity"]
-    assert r["interreflection_skipped"] and r["form_factors"]["rays"] == 0
-    assert any(e["stage"] == "interreflection" and "convex" in e["why"] for e in r["skipped"])
+    assert r.extra["interreflection_skipped"] and r.extra["form_factors"]["rays"] == 0
+    assert any(e.stage == "interreflection" and "convex" in e.why for e in r.skipped)
     one, two = s.read_results("local"), s.read_results("radiosity")
     for name in ("rho_d", "rho_s", "sigma"):
         assert np.array_equal(one.params[name], two.params[name], equal_nan=True)

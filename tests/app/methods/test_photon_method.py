@@ -72,7 +72,7 @@ def spot(sessions):
 
 def table3(reports):
     """Mean image error per method, every method rendered by method III's photon map (the paper's Table 3)."""
-    return {m: e["mean"] for m, e in reports["photon"]["table3"]["methods"].items()}
+    return {m: e["mean"] for m, e in reports["photon"].extra["table3"]["methods"].items()}
 
 
 def fold_bands(session, method):
@@ -173,7 +173,7 @@ def test_diffuse_fold_methods_two_and_three_agree(folds):
 
 def test_duck_image_error_of_method_three_below_one_and_two(duck):
     _, r = duck
-    img = {m: r[m]["image_error"]["mean"] for m in ("local", "radiosity", "photon")}
+    img = {m: r[m].image_error.mean for m in ("local", "radiosity", "photon")}
     assert img["photon"] < 0.95 * min(img["radiosity"], img["local"])      # measured 10.5 vs 11.7 (II), 12.0 (I)
     common = table3(r)
     assert common["photon"] == pytest.approx(img["photon"])                # III's own renderer is the common one
@@ -213,10 +213,10 @@ def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
     # Table 3's order II < I: with rho_d fitted together with the lobes method II keeps (radiosity.lobe_rho_d
     # "fit"); eq. 9's albedo at those points gave 22.3
     assert common["radiosity"] < common["local"]
-    te = {m: r[m]["truth_error"]["estimated"] for m in ("local", "radiosity", "photon")}
-    assert all(np.isfinite(e[k]["mean_rel"]) for e in te.values() for k in ("rho_d", "rho_s", "sigma"))
+    te = {m: {k: r[m].truth_rel(k) for k in ("rho_d", "rho_s", "sigma")} for m in ("local", "radiosity", "photon")}
+    assert all(np.isfinite(e[k]) for e in te.values() for k in ("rho_d", "rho_s", "sigma"))
     # method II's edge rule keeps the texture (the paper's patch mean blurs it: 27 % here)
-    assert te["radiosity"]["rho_d"]["mean_rel"] < te["local"]["rho_d"]["mean_rel"]    # measured 4.7 vs 5.7 %
+    assert te["radiosity"]["rho_d"] < te["local"]["rho_d"]    # measured 4.7 vs 5.7 %
 
 
 def test_cli_table_prints_table_three_with_every_method_rendered_by_the_photon_map(duck):
@@ -227,7 +227,7 @@ def test_cli_table_prints_table_three_with_every_method_rendered_by_the_photon_m
 
 
 def test_joint_solver_error_never_increases_and_converges_within_ten_iterations(duck):
-    its = duck[1]["photon"]["iterations"]
+    its = duck[1]["photon"].extra["iterations"]
     chi2 = [it["chi2"] for it in its]
     err = [it["error"] for it in its]
     assert 1 <= len(its) - 1 <= 10
@@ -238,7 +238,7 @@ def test_joint_solver_error_never_increases_and_converges_within_ten_iterations(
     # pixels (Table 3): measured relative RMSE 0.112 vs 0.143. (The error of the start itself, 0.104, now
     # includes the lobe fill's median prior; with 5.4's row interpolation it was 0.125, and 0.175 when that
     # still spread single odd lobes over whole rows; the end is 0.093 either way.)
-    t3 = duck[1]["photon"]["table3"]["methods"]
+    t3 = duck[1]["photon"].extra["table3"]["methods"]
     assert t3["photon"]["relative_rmse"] < 0.8 * t3["radiosity"]["relative_rmse"]
     assert all(it["elapsed_s"] >= 0 for it in its)
 
@@ -246,13 +246,13 @@ def test_joint_solver_error_never_increases_and_converges_within_ten_iterations(
 def test_paper_variant_records_its_oscillating_curve(sessions):
     s = sessions("duck", 64, (53, 41, 1, 0, 59, 47), 16)
     r = estimate_session(s, ["photon"], config(variant="paper", photons=100_000))["photon"]
-    err = [it["error"] for it in r["iterations"]]
-    assert len(err) == 51 and [it["iteration"] for it in r["iterations"]] == list(range(51))
+    err = [it["error"] for it in r.extra["iterations"]]
+    assert len(err) == 51 and [it["iteration"] for it in r.extra["iterations"]] == list(range(51))
     # its first step (a: rho_d with the specular term ignored) raises eq. 14 from method II's start, the steps after
     # lower it again: 0.1207 -> 0.1291 -> 0.1209 (iteration 42), then it oscillates
     assert err[1] > err[0] and min(err[2:]) < err[1]
     assert any(b > a for a, b in zip(err[2:], err[3:], strict=False))     # the paper's oscillation (Fig. 24)
-    assert r["best_iteration"] == int(np.argmin(err))
+    assert r.extra["best_iteration"] == int(np.argmin(err))
 
 
 def test_same_seed_same_result(sessions, tmp_path):
@@ -269,9 +269,9 @@ def test_same_seed_same_result(sessions, tmp_path):
 def test_photon_alone_renders_its_initial_method_in_table_three(sessions):
     s = sessions("duck", 64, (53, 41, 1, 0, 59, 47), 16)
     r = estimate_session(s, ["photon"], config(photons=20_000, joint_iterations=1))["photon"]
-    assert r["initial"] == "radiosity"
-    assert list(r["table3"]["methods"]) == ["radiosity", "photon"]
-    assert r["table3"]["methods"]["photon"]["mean"] == pytest.approx(r["image_error"]["mean"])
+    assert r.extra["initial"] == "radiosity"
+    assert list(r.extra["table3"]["methods"]) == ["radiosity", "photon"]
+    assert r.extra["table3"]["methods"]["photon"]["mean"] == pytest.approx(r.image_error.mean)
 
 
 def white_fold_session(path):
@@ -299,10 +299,10 @@ def test_bright_fold_stays_finite_bounded_and_flags_what_it_cannot_trust(tmp_pat
     for k in ("rho_d", "rho_s", "sigma"):
         assert np.isfinite(res.params[k][surface]).all()
     assert res.params["rho_d"][surface].max() <= 1.0
-    assert r["interreflection"]["max_indirect_share"] > 0.3          # the stiff case is exercised
-    assert r["interreflection"]["flagged_points"] > 0
+    assert r.extra["interreflection"]["max_indirect_share"] > 0.3          # the stiff case is exercised
+    assert r.extra["interreflection"]["flagged_points"] > 0
     assert ((res.flags[surface] & NOTE_DIVERGED) > 0).any()
-    errs = [it["error"] for it in r["iterations"]]
+    errs = [it["error"] for it in r.extra["iterations"]]
     assert len(errs) >= 2 and errs[-1] < errs[0]                       # no divergence
 
 

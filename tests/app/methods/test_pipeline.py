@@ -39,7 +39,7 @@ def run(session, variant):
 
 
 def rel(report, name):
-    return report["truth_error"]["estimated"][name]["mean_rel"]
+    return report.truth_rel(name)
 
 
 @pytest.mark.parametrize("scene,variant", [("sphere", "paper"), ("sphere", "robust"), ("vase", "robust")])
@@ -56,7 +56,7 @@ def test_noisy_convex_scene_errors_within_issue_tolerances(sessions, scene):
     assert rel(r, "rho_d") < 0.03
     assert rel(r, "rho_s") < 0.15
     assert rel(r, "sigma") < 0.10
-    assert r["truth_error"]["estimated"]["rho_d"]["n"] > 0.3 * (RIG.n_rows * RIG.n_cols) * 0.5
+    assert r.truth("rho_d").n > 0.3 * (RIG.n_rows * RIG.n_cols) * 0.5
 
 
 def test_vfold_local_method_overestimates_rho_d_near_the_fold(sessions):
@@ -80,10 +80,10 @@ def test_vfold_local_method_overestimates_rho_d_near_the_fold(sessions):
 def test_report_has_stage_times_coverage_and_image_error(sessions):
     r = run(sessions("sphere", "default"), "paper")
     for stage in ("load", "mesh", "observation_geometry", "local", "fill", "rerender", "total"):
-        assert r["wall_s"][stage] >= 0
-    assert r["image_error"]["mean"] >= 0 and r["image_error"]["relative_rmse"] < 0.2
-    assert abs(sum(r["coverage"].values()) - 1) < 1e-9
-    assert any(s["stage"] == "shadow rays" for s in r["skipped"])
+        assert r.wall_s[stage] >= 0
+    assert r.image_error.mean >= 0 and r.image_error.relative_rmse < 0.2
+    assert abs(sum(r.coverage.to_json().values()) - 1) < 1e-9
+    assert any(s.stage == "shadow rays" for s in r.skipped)
 
 
 def test_results_written_with_all_channels_and_flags(sessions):
@@ -129,7 +129,7 @@ def test_range_holes_are_flagged_not_crashed_on(sessions, tmp_path):
     res = Session.open(dst).read_results("local")
     assert (overall_state(res.flags)[40:44, 10:20] == NO_SURFACE).all()
     assert np.isfinite(res.params["rho_d"][np.isfinite(r)]).all()
-    assert rep["coverage"]["estimated"] >= 0
+    assert rep.coverage.estimated >= 0
 
 
 def test_cli_estimate_json_prints_the_report(sessions, capsys):

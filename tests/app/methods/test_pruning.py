@@ -40,7 +40,7 @@ def test_pruned_method_one_equals_its_full_run_exactly(session_of, scene, varian
     for k in ("rho_d", "rho_s", "sigma"):
         np.testing.assert_array_equal(pruned["local"].params[k], full["local"].params[k], err_msg=k)
     np.testing.assert_array_equal(pruned["local"].flags, full["local"].flags)
-    assert [e["stage"] for e in reports["local"]["skipped"]] == ["shadow rays"]
+    assert [e.stage for e in reports["local"].skipped] == ["shadow rays"]
 
 
 @pytest.mark.parametrize("scene", ["sphere", "vase"])
@@ -51,20 +51,20 @@ def test_pruned_run_of_every_method_equals_full_run_within_noise(session_of, sce
     surface = np.isfinite(Session.open(session_of(scene)).read_range())
     for m in METHODS:
         a, b = full[m], pruned[m]
-        assert full_reports[m]["pruned"] is False and pruned_reports[m]["pruned"] is True
+        assert full_reports[m].pruned is False and pruned_reports[m].pruned is True
         for k in ("rho_d", "rho_s", "sigma"):
             np.testing.assert_allclose(b.params[k][surface], a.params[k][surface], atol=1e-6, err_msg=f"{m} {k}")
         assert np.array_equal(a.flags & 0xFFF, b.flags & 0xFFF), m                 # every state
         notes = (a.flags ^ b.flags) >> 16 << 16
         assert not (notes & ~np.uint32(NOTE_ILL_CONDITIONED)).any(), m            # only that note may differ
-    skipped = {e["stage"]: e for e in pruned_reports["local"]["skipped"]}
-    assert "shadow rays" in skipped and skipped["shadow rays"]["saved_s"] >= 0
-    assert skipped["shadow rays"]["saved_how"].startswith("measured")        # the full run just before measured it
+    skipped = {e.stage: e for e in pruned_reports["local"].skipped}
+    assert "shadow rays" in skipped and skipped["shadow rays"].saved_s >= 0
+    assert skipped["shadow rays"].saved_how.startswith("measured")        # the full run just before measured it
     for m in METHODS:
-        assert pruned_reports[m]["full_path"]["method_s"] == full_reports[m]["wall_s"]["method_total"]
-    assert all(e["why"] and "saved_how" in e for e in skipped.values())
-    assert pruned_reports["local"]["shadow_rays"] == 0 and full_reports["local"]["shadow_rays"] > 0
-    assert not full_reports["local"]["skipped"]
+        assert pruned_reports[m].full_path.method_s == full_reports[m].wall_s["method_total"]
+    assert all(e.why and e.saved_how is not None for e in skipped.values())
+    assert pruned_reports["local"].shadow_rays == 0 and full_reports["local"].shadow_rays > 0
+    assert not full_reports["local"].skipped
 
 
 def test_a_lamp_without_coverage_is_dropped_and_changes_nothing(session_of, tmp_path):
@@ -81,8 +81,8 @@ def test_a_lamp_without_coverage_is_dropped_and_changes_nothing(session_of, tmp_
     a = dst.read_results("local")
     pruned = estimate_session(dst, ["local"], cfg)["local"]
     b = dst.read_results("local")
-    assert pruned["dropped_lamps"] == [LAMPS[6]] and LAMPS[6] not in pruned["lamps"] and LAMPS[6] in full["lamps"]
-    assert any(e["stage"] == f"lamps {LAMPS[6]}" and e["saved_s"] >= 0 for e in pruned["skipped"])
+    assert pruned.dropped_lamps == (LAMPS[6],) and LAMPS[6] not in pruned.lamps and LAMPS[6] in full.lamps
+    assert any(e.stage == f"lamps {LAMPS[6]}" and e.saved_s >= 0 for e in pruned.skipped)
     for k in ("rho_d", "rho_s", "sigma"):
         np.testing.assert_array_equal(a.params[k], b.params[k])
     # the one difference: the full run notes the clipped observations it left out, the pruned run never saw them
