@@ -1,6 +1,8 @@
 """`refscan report`: report.md and its figures, held-out lamps, and recorded data left untouched."""
 
 import hashlib
+import json
+import shutil
 
 import numpy as np
 import PIL.Image
@@ -78,3 +80,15 @@ def test_report_without_results_says_so(tmp_path):
                          SimOptions(spp=1, bounces=0))
     out = write_report(Session.open(s.path).path)
     assert "No method has results yet" in out.path.read_text() and not out.figures
+
+
+def test_a_malformed_report_json_is_a_one_line_error_naming_the_file(session, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(session.path, copy)
+    file = copy / "results" / "local" / "report.json"
+    data = json.loads(file.read_text())
+    data["skipped"] = ["shadow rays"]
+    file.write_text(json.dumps(data))
+    assert main(["report", str(copy), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(file) in err and "skipped[0]" in err
