@@ -29,6 +29,7 @@ from app.gui.figures import draw_estimates
 from app.gui.knobs import KnobForm
 from app.gui.plot_canvas import PlotCanvas
 from app.methods.events import EstimationEvent
+from app.methods.report import MethodReport
 
 KNOWN_METHODS = (("local", "I local (3)"), ("radiosity", "II radiosity (4)"), ("photon", "III photon mapping (5)"))
 COLUMNS = ("method", "variant", "run time s", "image error mean", "image error var", "rel. RMSE", "rho_d err",
@@ -40,14 +41,12 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
-def report_row(name: str, r: dict) -> list[str]:
+def report_row(name: str, r: MethodReport) -> list[str]:
     """One table row of a method's report (the columns of refscan estimate's table)."""
-    te = (r.get("truth_error") or {}).get("estimated") or {}
-    rel = [(te.get(k) or {}).get("mean_rel") for k in ("rho_d", "rho_s", "sigma")]
-    img = r["image_error"]
-    return [name, str(r.get("variant", "-")), f"{r['wall_s']['total']:.2f}", f"{img['mean']:.3f}",
-            f"{img['variance']:.3f}", _pct(img.get("relative_rmse")), *map(_pct, rel),
-            _pct(r["coverage"]["estimated"])]
+    rel = [r.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")]
+    img = r.image_error
+    return [name, str(r.extra.get("variant", "-")), f"{r.wall_s['total']:.2f}", f"{img.mean:.3f}",
+            f"{img.variance:.3f}", _pct(img.relative_rmse), *map(_pct, rel), _pct(r.coverage.estimated)]
 
 
 class EstimateView(QWidget):
@@ -79,7 +78,7 @@ class EstimateView(QWidget):
         self.table.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
         self.canvas = PlotCanvas(12, 3.6)
         self._live: list[dict] = []
-        self._reports: dict[str, dict] = {}
+        self._reports: dict[str, MethodReport] = {}
         self._fraction: float | None = None
         self._layout(methods)
         self.canvas.show_figure(lambda fig: draw_estimates(fig, {}))
@@ -199,7 +198,7 @@ class EstimateView(QWidget):
             self._live.append({"iteration": event.iteration, "error": event.error, "elapsed_s": event.elapsed_s})
             self.canvas.show_figure(lambda fig: draw_estimates(fig, self._reports, self._live))
 
-    def show_reports(self, reports: dict[str, dict]) -> None:
+    def show_reports(self, reports: dict[str, MethodReport]) -> None:
         """The table, the error/time chart and the per-iteration curves of these reports."""
         self.table.setRowCount(len(reports))
         for i, (name, r) in enumerate(reports.items()):

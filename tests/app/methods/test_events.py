@@ -106,7 +106,7 @@ def test_elapsed_time_counts_up_from_the_run_s_start(full_run):
 def test_method_iii_sends_one_event_per_iteration_with_the_reported_error(full_run):
     seen, reports = full_run
     its = [e for e in seen if e.stage == Stage.ITERATION]
-    recorded = reports["photon"]["iterations"]
+    recorded = reports["photon"].extra["iterations"]
     assert len(recorded) >= 2
     assert [e.iteration for e in its] == [it["iteration"] for it in recorded]
     assert [e.error for e in its] == [it["error"] for it in recorded]
