@@ -69,10 +69,9 @@ def photon_model(prep: Prepared, cfg: PhotonConfig, proposal: tuple[np.ndarray, 
     rig, obs = prep.session.rig, prep.obs
     gains = rig.intensity * rig.lamp_gains[obs.lamps]
     point_vertex = prep.mesh.pixel_vertex.reshape(-1)[obs.pixels]
-    return build_photon_model(prep.mesh, point_vertex, obs.view, rig, obs.lamps, gains, proposal, cfg.photons,
-                              cfg.bins_for(rig.n_cols), cfg.max_reflections, cfg.radius, cfg.cos_compat,
-                              cfg.open_rays, cfg.area_samples, cfg.seed, cfg.stride_for(rig.n_cols),
-                              cfg.gap_cap, gap_test(prep), transport_mesh(prep, cfg))
+    return build_photon_model(prep.mesh, point_vertex, obs.view, rig, obs.lamps, gains, proposal,
+                              config=cfg.photon_map(rig.n_cols), gap_test=gap_test(prep),
+                              transport=transport_mesh(prep, cfg))
 
 
 def render_full(prep: Prepared, model: PhotonModel, params: tuple[np.ndarray, np.ndarray, np.ndarray]

@@ -43,6 +43,22 @@ Params = tuple[np.ndarray, np.ndarray, np.ndarray]   # rho_d [N, 3], rho_s [N, 3
 GRAZING_COS = 0.05
 
 
+@dataclass(frozen=True)
+class PhotonMapConfig:
+    """The forward model's knobs (eqs. 11-13): what build_photon_model traces and gathers for one scan."""
+
+    photons: int            # photons per lamp
+    bins: int               # lamp-angle bins photons are emitted from per lamp (n_cols: one per column, exact)
+    max_reflections: int    # reflections per photon
+    radius: float           # kernel radius of the density estimate (m)
+    cos_compat: float       # photons count at a point when their surface normal is within acos(this)
+    open_rays: int          # rays per point that find where interreflection can happen
+    area_samples: int       # surface samples per kernel disc that measure the kernel's area
+    seed: int
+    stride: int = 1         # > 1: gather at every stride-th row and column only, the other points take the nearest
+    gap_cap: float = 1.0    # > 1: incoming light through gaps in the scan boosted by at most this (1: none)
+
+
 # ---------------------------------------------------------------- geometry helpers
 
 
@@ -325,10 +341,11 @@ _PATH_FIELDS = ("parent", "level", "corners", "bary", "cos_in", "cos_out", "thet
 
 
 def trace_photons(
-    surf: Surface, rig: RigConfig, lamps: np.ndarray, gains: np.ndarray, proposal: Params, photons_per_lamp: int,
-    bins: int, max_reflections: int, seed: int, open_share: np.ndarray, floor: float = 0.25,
+    surf: Surface, rig: RigConfig, lamps: np.ndarray, gains: np.ndarray, proposal: Params, open_share: np.ndarray,
+    *, config: PhotonMapConfig, floor: float = 0.25,
 ) -> PhotonPaths:
-    """Photons of every lamp (split over its bin angles), from their first hit on, with up to max_reflections.
+    """Photons of every lamp (split over its config.bins angles), from their first hit on, with up to
+    config.max_reflections; config.photons per lamp.
 
     The first hit is sampled on the surface rather than by an emission ray: the photon that lamp p at bin angle b
     delivers to a uniform point y of face f (probability q_f) carries Y cos(theta_d)/D^2 * A_f / (n q_f) if y sees
@@ -339,6 +356,7 @@ def trace_photons(
     gains [P] their Y*gain; proposal: per-point parameters that shape the bounce directions (the initial
     estimate). Deterministic in seed: each (lamp, bin) draws from its own stream.
     """
+    photons_per_lamp, bins, max_reflections, seed = config.photons, config.bins, config.max_reflections, config.seed
     rho_d0, rho_s0, sigma0 = proposal
     md, ms = rho_d0.mean(axis=1), rho_s0.mean(axis=1)
     share0 = np.where(md + ms > 0, ms / np.where(md + ms > 0, md + ms, 1.0), 0.0)
@@ -576,8 +594,8 @@ def kernel_areas(points: np.ndarray, normals: np.ndarray, samples: AreaSamples, 
 
 def gather_photons(
     paths: PhotonPaths, points: np.ndarray, normals: np.ndarray, view: np.ndarray, columns: np.ndarray,
-    area: np.ndarray, n_lamps: int, n_cols: int, bins: int, radius: float, cos_compat: float,
-    gather_point: np.ndarray, nearest: np.ndarray, boost: np.ndarray | None = None,
+    area: np.ndarray, gather_point: np.ndarray, nearest: np.ndarray, boost: np.ndarray | None = None, *,
+    n_lamps: int, n_cols: int, config: PhotonMapConfig,
 ) -> Gather:
     """Neighbours of every gather point among the photons of the two lamp-angle bins around its column (eq. 13).
 
@@ -586,6 +604,7 @@ def gather_photons(
     arriving from behind x are ignored, and so is a point whose kernel holds no surface. boost [N] multiplies a
     point's weights (the gap correction).
     """
+    bins, radius, cos_compat = config.bins, config.radius, config.cos_compat
     g_n = len(gather_point)
     pts, nrm, vw = points[gather_point], normals[gather_point], view[gather_point]
     b0, b1, t = column_bins(n_cols, bins)
@@ -704,56 +723,56 @@ class PhotonModel:
 
 def build_photon_model(
     mesh: GridMesh, point_vertex: np.ndarray, view: np.ndarray, rig: RigConfig, lamps: np.ndarray,
-    gains: np.ndarray, proposal: Params, photons: int, bins: int, max_reflections: int, radius: float,
-    cos_compat: float, open_rays: int, samples_per_kernel: int, seed: int, gather_stride: int = 1,
-    gap_cap: float = 1.0, gap_test: GapTest | None = None, transport: GridMesh | None = None,
+    gains: np.ndarray, proposal: Params, *, config: PhotonMapConfig, gap_test: GapTest | None = None,
+    transport: GridMesh | None = None,
 ) -> PhotonModel:
     """Trace and gather the photons of every lamp (surface points = mesh vertices point_vertex, obs order).
 
     transport: the mesh photons travel on (default: mesh), e.g. the same range grid with a larger depth jump so
     steep faces sampled only every few centimetres still reflect light; its vertices take the parameters of the
     surface point at the same pixel (or the nearest one). The gather is at the surface points of `mesh`.
-    gather_stride > 1 gathers at every stride-th row and column only (the kernel spans many pixels at high
+    config.stride > 1 gathers at every stride-th row and column only (the kernel spans many pixels at high
     resolution, so neighbouring estimates are nearly the same) and gives the other points their nearest one's.
-    gap_cap > 1 scales each point's incoming indirect light by Hemisphere.gap_boost (at most gap_cap): light from
-    surface the scan never saw (1 = no correction).
+    config.gap_cap > 1 scales each point's incoming indirect light by Hemisphere.gap_boost (at most gap_cap):
+    light from surface the scan never saw (1 = no correction); gap_test is then method II's test of rays that
+    leave through a gap (hemisphere).
     """
+    c = config
     sec: dict[str, float] = {}
     t0 = time.perf_counter()
     mt = transport if transport is not None else mesh
     pv_t = np.nonzero(np.isfinite(mt.normals).all(axis=1))[0]
     caster = RayCaster(mt.vertices, mt.faces)
-    samples = area_samples(mt.vertices, mt.faces, mt.normals, samples_per_kernel, radius, seed, caster)
+    samples = area_samples(mt.vertices, mt.faces, mt.normals, c.area_samples, c.radius, c.seed, caster)
     surf = photon_surface(mt, pv_t, caster, samples.face_share)
     points, normals = mesh.vertices[point_vertex], mesh.normals[point_vertex]
     param_weights = transport_weights(mesh.vertex_pixel[point_vertex], points, normals, mt.vertex_pixel[pv_t],
                                       surf.points, surf.normals)
     to_points = transport_weights(mt.vertex_pixel[pv_t], surf.points, surf.normals,
                                   mesh.vertex_pixel[point_vertex], points, normals)
-    hemi = hemisphere(surf, bins, open_rays, seed, gap_test if gap_cap > 1 else None)
-    share = smooth_over(hemi.open_share, surf.points, surf.areas, radius)
+    hemi = hemisphere(surf, c.bins, c.open_rays, c.seed, gap_test if c.gap_cap > 1 else None)
+    share = smooth_over(hemi.open_share, surf.points, surf.areas, c.radius)
     sec["photon_open"] = time.perf_counter() - t0
     p = len(lamps)
     inter = bool(share.max() > 0) if share.size else False
     t0 = time.perf_counter()
     if inter:
-        paths = trace_photons(surf, rig, lamps, gains, on_transport(param_weights, proposal), photons, bins,
-                              max_reflections, seed, share)
+        paths = trace_photons(surf, rig, lamps, gains, on_transport(param_weights, proposal), share, config=c)
     else:
         paths = _assemble({k: [] for k in _PATH_FIELDS}, 0, 0, len(pv_t))
     sec["photon_trace"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pixels = mesh.vertex_pixel[point_vertex]
     columns = pixels % mesh.shape[1]
-    gp, nearest = gather_points(points, normals, pixels, mesh.shape[1], gather_stride, cos_compat)
-    area = kernel_areas(points[gp], normals[gp], samples, radius, cos_compat) if inter else np.zeros(len(gp))
+    gp, nearest = gather_points(points, normals, pixels, mesh.shape[1], c.stride, c.cos_compat)
+    area = kernel_areas(points[gp], normals[gp], samples, c.radius, c.cos_compat) if inter else np.zeros(len(gp))
     boost = None
-    if gap_cap > 1:
-        boost = to_points @ smooth_over(hemi.gap_boost(gap_cap)[None], surf.points, surf.areas, radius)[0]
-    gather = gather_photons(paths, points, normals, view, columns, area, p, mesh.shape[1], bins, radius, cos_compat,
-                            gp, nearest, boost)
+    if c.gap_cap > 1:
+        boost = to_points @ smooth_over(hemi.gap_boost(c.gap_cap)[None], surf.points, surf.areas, c.radius)[0]
+    gather = gather_photons(paths, points, normals, view, columns, area, gp, nearest, boost, n_lamps=p,
+                            n_cols=mesh.shape[1], config=c)
     sec["photon_gather"] = time.perf_counter() - t0
-    return PhotonModel(paths, gather, bins, inter, sec, param_weights)
+    return PhotonModel(paths, gather, c.bins, inter, sec, param_weights)
 
 
 def transport_weights(src_pixels: np.ndarray, src_points: np.ndarray, src_normals: np.ndarray,

@@ -55,6 +55,7 @@ from estimation.local import (
 )
 from estimation.photon.forward import (
     Params,
+    PhotonMapConfig,
     PhotonModel,
     indirect_irradiance,
     lobe,
@@ -140,6 +141,13 @@ class PhotonConfig:
     def bins_for(self, n_cols: int) -> int:
         """Lamp-angle bins for a scan of n_cols columns (column_bins, or n_cols when 0 or more than n_cols)."""
         return n_cols if self.column_bins == 0 or self.column_bins >= n_cols else self.column_bins
+
+    def photon_map(self, n_cols: int) -> PhotonMapConfig:
+        """The forward model's knobs for a scan of n_cols columns (bins_for, stride_for)."""
+        return PhotonMapConfig(photons=self.photons, bins=self.bins_for(n_cols), max_reflections=self.max_reflections,
+                               radius=self.radius, cos_compat=self.cos_compat, open_rays=self.open_rays,
+                               area_samples=self.area_samples, seed=self.seed, stride=self.stride_for(n_cols),
+                               gap_cap=self.gap_cap)
 
 
 def photon_config_from_dict(table: dict) -> PhotonConfig:

@@ -7,6 +7,7 @@ from estimation.core.observe import observation_geometry
 from estimation.core.rig import RigConfig, lamp_positions
 from estimation.core.surface import range_to_mesh
 from estimation.photon.forward import (
+    PhotonMapConfig,
     build_photon_model,
     column_bins,
     indirect_irradiance,
@@ -50,8 +51,9 @@ def fold():
 
 def photon_indirect(f, photons, seed=0, bins=16):
     obs, params = f["obs"], f["params"]
-    model = build_photon_model(f["mesh"], f["pv"], obs.view, RIG, obs.lamps, np.ones(1), params, photons, bins, 3,
-                               0.008, 0.5, 16, 100, seed)
+    config = PhotonMapConfig(photons=photons, bins=bins, max_reflections=3, radius=0.008, cos_compat=0.5,
+                             open_rays=16, area_samples=100, seed=seed)
+    model = build_photon_model(f["mesh"], f["pv"], obs.view, RIG, obs.lamps, np.ones(1), params, config=config)
     powers = model_powers(model, params)
     e = indirect_irradiance(model.gather, powers)
     s = specular_gather(model.gather, powers, params[2])
@@ -139,8 +141,10 @@ def test_convex_sphere_has_no_interreflection():
     obs = observation_geometry(mesh, rig, lamps=np.array([LAMP]))
     n = len(obs.pixels)
     params = (np.full((n, 3), 0.5), np.full((n, 3), 0.2), np.full(n, 0.1))
+    config = PhotonMapConfig(photons=10_000, bins=8, max_reflections=3, radius=0.01, cos_compat=0.5, open_rays=8,
+                             area_samples=50, seed=0)
     model = build_photon_model(mesh, mesh.pixel_vertex.reshape(-1)[obs.pixels], obs.view, rig, obs.lamps,
-                               np.ones(1), params, 10_000, 8, 3, 0.01, 0.5, 8, 50, 0)
+                               np.ones(1), params, config=config)
     assert not model.interreflection and len(model.paths) == 0
     assert not indirect_irradiance(model.gather, np.zeros((0, 3))).any()
 

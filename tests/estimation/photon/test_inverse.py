@@ -1,0 +1,78 @@
+"""Method III's solvers (estimation/photon/inverse.py): the forward model's knobs, the two variants' records."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from estimation.core.observe import observation_geometry
+from estimation.core.rig import RigConfig
+from estimation.core.states import ESTIMATED
+from estimation.core.surface import range_to_mesh
+from estimation.local import LocalConfig
+from estimation.photon.forward import PhotonMapConfig, build_photon_model
+from estimation.photon.inverse import PhotonConfig, estimate_photon
+from sim.render import Renderer, RenderSettings
+from sim.scenes import get_scene
+from sim.sensor import expose
+
+RIG = RigConfig(n_rows=32, n_cols=32)
+LAMPS = np.array([17, 29])
+
+
+def test_photon_map_takes_the_scans_bins_and_stride():
+    cfg = PhotonConfig(photons=5000, column_bins=0, gather_stride=0, gap_cap=2.0, seed=7)
+    assert cfg.photon_map(512) == PhotonMapConfig(photons=5000, bins=512, max_reflections=cfg.max_reflections,
+                                                  radius=cfg.radius, cos_compat=cfg.cos_compat,
+                                                  open_rays=cfg.open_rays, area_samples=cfg.area_samples, seed=7,
+                                                  stride=4, gap_cap=2.0)
+    assert PhotonConfig(column_bins=16, gather_stride=2).photon_map(64).bins == 16
+    assert PhotonConfig(column_bins=16, gather_stride=2).photon_map(64).stride == 2
+
+
+def test_build_photon_model_takes_its_options_by_keyword_only():
+    with pytest.raises(TypeError):
+        build_photon_model(None, None, None, RIG, LAMPS, None, None, PhotonConfig().photon_map(32))
+
+
+@pytest.fixture(scope="module")
+def fold():
+    """vfold at 32x32 under two lamps (captures without noise), its observations, a photon model and a flat start."""
+    r = Renderer(get_scene("vfold"), RIG)
+    mesh = range_to_mesh(r.range_image(), RIG)
+    obs = observation_geometry(mesh, RIG, lamps=LAMPS)
+    images = np.stack([expose(r.capture([p], RenderSettings(bounces=2, spp=4, seed=1)), RIG.sensor, None)
+                       .reshape(-1, 3)[obs.pixels] for p in LAMPS])
+    n = len(obs.pixels)
+    start = (np.full((n, 3), 0.5), np.full((n, 3), 0.05), np.full(n, 0.1))
+    cfg = PhotonConfig(photons=5000, max_iterations=2, joint_iterations=2)
+    model = build_photon_model(mesh, mesh.pixel_vertex.reshape(-1)[obs.pixels], obs.view, RIG, obs.lamps,
+                               RIG.intensity * RIG.lamp_gains[obs.lamps], start, config=cfg.photon_map(RIG.n_cols))
+    states = (np.full(n, ESTIMATED, np.uint32), np.full(n, ESTIMATED, np.uint32), np.zeros(n, np.uint32))
+    return obs, images, model, start, states, cfg
+
+
+def run(fold, variant):
+    obs, images, model, start, states, cfg = fold
+    seen = []
+    res = estimate_photon(obs, images, RIG.sensor, model, start, states, dataclasses.replace(cfg, variant=variant),
+                          LocalConfig(variant="robust"), (RIG.n_rows, RIG.n_cols),
+                          on_iteration=lambda k, err, _t: seen.append((k, err)))
+    return res, seen
+
+
+def test_paper_variant_runs_max_iterations_and_reports_each_to_the_callback(fold):
+    res, seen = run(fold, "paper")
+    assert [it["iteration"] for it in res.iterations] == [0, 1, 2]
+    assert seen == [(it["iteration"], it["error"]) for it in res.iterations]
+    errs = np.array([it["error"] for it in res.iterations])
+    assert res.best_iteration.max() <= 2 and np.isfinite(errs).all()
+
+
+def test_joint_variant_keeps_its_last_iterate_for_every_point(fold):
+    res, seen = run(fold, "joint")
+    last = res.iterations[-1]["iteration"]
+    assert 1 <= last <= 2 and (res.best_iteration == last).all()
+    assert seen == [(it["iteration"], it["error"]) for it in res.iterations]
+    chi2 = [it["chi2"] for it in res.iterations]
+    assert all(b <= a for a, b in zip(chi2, chi2[1:], strict=False))
