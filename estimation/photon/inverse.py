@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
@@ -54,6 +54,7 @@ from estimation.local import (
     usable_observations,
 )
 from estimation.photon.forward import (
+    Gather,
     Params,
     PhotonMapConfig,
     PhotonModel,
@@ -622,6 +623,163 @@ def blend(a: Params, b: Params, h: float) -> Params:
     return tuple(x + h * (y - x) for x, y in zip(a, b, strict=True))
 
 
+@dataclass(frozen=True)
+class Problem:
+    """What both solvers share: the usable observations' radiance and masks, the direct terms, the sensor-noise
+    weights, and the photon model that renders their indirect light."""
+
+    obs: Observations
+    model: PhotonModel
+    sensor: SensorConfig
+    radiance: np.ndarray   # [P, N, 3] radiance of the usable observations, 0 elsewhere
+    usable: np.ndarray     # [P, N] method I's rule
+    tdiff: np.ndarray      # [P, N] the usable T_diff observations
+    tboth: np.ndarray      # [P, N] the usable T_both observations
+    d: np.ndarray          # [P, N] D = e cos(theta_d)
+    e_lamp: np.ndarray     # [P, N] e = Y/D^2
+    w: np.ndarray          # [P, N, 1] 1/variance of each usable observation
+
+    def score(self, params: Params) -> Rendered:
+        """Render params and score them (eqs. 13, 14; render_and_score)."""
+        return render_and_score(self.model, self.obs, self.radiance, self.usable, self.d, self.e_lamp, params,
+                                self.w)
+
+
+def photon_problem(obs: Observations, images: np.ndarray, sensor: SensorConfig, model: PhotonModel,
+                   local: LocalConfig) -> Problem:
+    """Eq. 14's data for both solvers: the usable observations' radiance, masks, direct terms and noise weights."""
+    radiance = to_radiance(images, sensor)
+    usable, tdiff, tboth = observation_masks(obs, images, sensor, local.cos_min)
+    radiance = np.where(usable[..., None], radiance, 0.0)
+    d, e_lamp = direct_terms(obs)
+    return Problem(obs, model, sensor, radiance, usable, tdiff, tboth, d, e_lamp,
+                   noise_weights(radiance, usable, sensor))
+
+
+@dataclass
+class IterationLog:
+    """The iteration record (eq. 14 and elapsed time per iteration, Fig. 24) and each point's kept iterate."""
+
+    best: Params                 # each point's iterate with its smallest eq. 14 so far
+    best_err: np.ndarray         # [N] its eq. 14
+    best_it: np.ndarray          # [N] its iteration
+    total_sq: float              # sum of the squared radiance: the relative error's scale
+    t0: float                    # clock value the elapsed times count from
+    clock: Callable[[], float]
+    on_iteration: Callable[[int, float, float], None] | None
+    iterations: list[dict] = field(default_factory=list)
+
+    def record(self, k: int, r: Rendered) -> None:
+        """Keep r at the points where it lowers eq. 14, log iteration k, and call on_iteration."""
+        better = r.err < self.best_err
+        for bx, px in zip(self.best, r.params, strict=True):
+            bx[better] = px[better]
+        self.best_err = np.where(better, r.err, self.best_err)
+        self.best_it[better] = k
+        self.iterations.append({"iteration": k, "error": math.sqrt(r.total / self.total_sq), "eq14": r.total,
+                                "chi2": r.total_chi2, "elapsed_s": round(self.clock() - self.t0, 4)})
+        if self.on_iteration is not None:
+            self.on_iteration(k, self.iterations[-1]["error"], self.iterations[-1]["elapsed_s"])
+
+    def keep_last(self, r: Rendered) -> None:
+        """Make r, the last iterate logged, every point's kept iterate."""
+        self.best, self.best_err = r.params, r.err
+        self.best_it[:] = self.iterations[-1]["iteration"]
+
+
+def paper_iteration(prob: Problem, cur: Rendered, log: IterationLog, cfg: PhotonConfig,
+                    local: LocalConfig) -> Rendered:
+    """Seed paper 5.2, Fig. 19: per iteration (a) diffuse_step on T_diff, then (b) specular_step on T_both."""
+    for k in range(1, cfg.max_iterations + 1):
+        p = cur.params
+        rho_d = diffuse_step(prob.radiance, prob.d, cur.incoming.e, prob.tdiff, p[0], cfg.rho_d_max)
+        rho_s, sigma = specular_step(prob.obs, prob.radiance, prob.d, prob.e_lamp, cur.incoming.e,
+                                     partial(specular_in, prob.model, cur.incoming), prob.tboth, (rho_d, p[1], p[2]),
+                                     cfg.sigma_step, local.sigma_min)
+        cur = prob.score((rho_d, rho_s, sigma))
+        log.record(k, cur)
+    return cur
+
+
+def joint_step(prob: Problem, cur: Rendered, cfg: PhotonConfig, local: LocalConfig, shape: tuple[int, int],
+               lobe_points: np.ndarray, nodes: np.ndarray, node_gather: Gather) -> tuple[Params, JointDecision]:
+    """Eq. 14 minimised per point in all three parameters with cur's incoming indirect light held fixed (method
+    I's fit, the indirect light in the bases): the candidate and the decision it comes from."""
+    p = cur.params
+    n = prob.radiance.shape[1]
+    s_nodes = np.stack([specular_gather(node_gather, cur.incoming.powers, np.full(n, sg))
+                        for sg in nodes]).astype(np.float32)
+    # where interreflection is a negligible part of the light, its photon noise would only add a free basis
+    quiet = indirect_share(prob.d, cur.incoming.e, prob.usable) < cfg.min_indirect_share
+    s_nodes[:, :, quiet] = 0.0
+    terms = fit_terms(prob.radiance, prob.usable, prob.sensor, prob.obs, prob.d, prob.e_lamp, cur.incoming.e,
+                      s_nodes, nodes)
+    fit = joint_fit(terms, local, lobe_points)
+    dec = joint_decision(fit, terms, prob.obs, local, (p[1], p[2]), prob.obs.pixels, shape, cfg,
+                         partial(gathered_s, prob.model, cur, quiet))
+    # a point no usable observation constrains keeps its albedo (as in the paper variant's step (a)): it still
+    # reflects light onto the others, and the transport surface the scan missed takes its neighbours' values
+    observed = (fit.n_obs > 0)[:, None]
+    cand = (np.where(observed, np.clip(dec.params[0], 0.0, cfg.rho_d_max), p[0]), dec.params[1], dec.params[2])
+    return cand, dec
+
+
+def line_search(prob: Problem, cur: Rendered, cand: Params) -> Rendered | None:
+    """The step from cur towards cand, halved twice at most, that does not raise the noise-weighted eq. 14; None
+    where even the shortest raises it."""
+    trial = None
+    for h in (1.0, 0.5, 0.25):
+        trial = prob.score(blend(cur.params, cand, h))
+        if trial.total_chi2 <= cur.total_chi2:
+            break
+    return None if trial is None or trial.total_chi2 > cur.total_chi2 else trial
+
+
+def joint_solver(prob: Problem, cur: Rendered, log: IterationLog, cfg: PhotonConfig, local: LocalConfig,
+                 shape: tuple[int, int], states: tuple[np.ndarray, np.ndarray, np.ndarray], base_notes: np.ndarray,
+                 ) -> tuple[Rendered, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Beyond the paper's Fig. 19: eq. 14 in all parameters together (joint_step), safeguarded (line_search), the
+    indirect light re-rendered after each outer iteration; the last iterate and its states."""
+    # the joint fit's sigma search needs S(sigma) at the nodes only where a lobe can be measured (a usable T_both
+    # observation); the fixed-lobe fits elsewhere gather S at their own sigma (gathered_s)
+    lobe_points = prob.tboth.any(axis=0)
+    nodes = sigma_nodes(local)
+    node_gather = restrict_gather(prob.model.gather, lobe_points)
+    for k in range(1, cfg.joint_iterations + 1):
+        cand, dec = joint_step(prob, cur, cfg, local, shape, lobe_points, nodes, node_gather)
+        trial = line_search(prob, cur, cand)
+        if trial is None:
+            break   # no step lowers the weighted eq. 14: the last iterate stands
+        gain = cur.total_chi2 - trial.total_chi2
+        cur = trial
+        states = (dec.diffuse_state, dec.specular_state, base_notes | dec.notes)
+        log.record(k, cur)
+        if gain <= cfg.tolerance * (cur.total_chi2 + gain):
+            break
+    # the joint solver lowers its objective for all points together (each point's light depends on the
+    # others'), so its last iterate is kept whole; picking per point among iterates would mix estimates that
+    # do not explain each other's interreflection, and where albedo and an interreflected lobe cannot be
+    # told apart, pick between them at random (measured: a bimodal +-15 % rho_d at the glossy fold)
+    log.keep_last(cur)
+    return cur, states
+
+
+def photon_result(prob: Problem, cur: Rendered, log: IterationLog, states: tuple[np.ndarray, np.ndarray, np.ndarray],
+                  cfg: PhotonConfig, local: LocalConfig) -> PhotonResult:
+    """The kept iterates as the result: NOTE_DIVERGED where rho_d hit rho_d_max, the light is mostly indirect
+    (the last render's share) or eq. 14 is not finite; non-finite values zeroed, sigma <= 0 the default."""
+    share = indirect_share(prob.d, cur.incoming.e, prob.usable)
+    best = log.best
+    capped = (best[0] >= cfg.rho_d_max * (1 - 1e-9)).any(axis=1)
+    unreliable = capped | (share > cfg.max_indirect_share) | ~np.isfinite(log.best_err)
+    d_state, s_state, notes = states
+    notes = np.asarray(notes, np.uint32) | np.where(unreliable, NOTE_DIVERGED, 0).astype(np.uint32)
+    rho_d, rho_s, sigma = (np.nan_to_num(x, nan=0.0, posinf=0.0) for x in best)
+    sigma = np.where(sigma > 0, sigma, local.sigma_default)
+    return PhotonResult(rho_d, rho_s, sigma, np.asarray(d_state, np.uint32), np.asarray(s_state, np.uint32), notes,
+                        log.iterations, log.best_it, share)
+
+
 def estimate_photon(
     obs: Observations, images: np.ndarray, sensor: SensorConfig, model: PhotonModel, initial: Params,
     states: tuple[np.ndarray, np.ndarray, np.ndarray], cfg: PhotonConfig, local: LocalConfig, shape: tuple[int, int],
@@ -641,97 +799,18 @@ def estimate_photon(
     on_iteration(k, relative error, elapsed s): called after each iteration (k = 0: the initial values).
     """
     t0 = clock() if started is None else started
-    radiance = to_radiance(images, sensor)
-    usable, tdiff, tboth = observation_masks(obs, images, sensor, local.cos_min)
-    radiance = np.where(usable[..., None], radiance, 0.0)
-    d, e_lamp = direct_terms(obs)
-    n = radiance.shape[1]
-    pixels = obs.pixels
-    params = starting_params(initial, np.asarray(states[1]) == ESTIMATED, pixels, shape, cfg)
-    d_state, s_state, notes = (np.array(x) for x in states)
-    base_notes = clipped_notes(obs, images, sensor)
-    total_sq = float(np.sum(radiance**2)) or 1.0
-
-    w = noise_weights(radiance, usable, sensor)
-
-    def score(p: Params) -> Rendered:
-        return render_and_score(model, obs, radiance, usable, d, e_lamp, p, w)
-
-    cur = score(params)
-    best = tuple(x.copy() for x in params)
-    best_err, best_it = cur.err.copy(), np.zeros(n, np.int64)
-    iterations: list[dict] = []
-
-    def record(k: int, r: Rendered) -> None:
-        nonlocal best_err
-        better = r.err < best_err
-        for bx, px in zip(best, r.params, strict=True):
-            bx[better] = px[better]
-        best_err = np.where(better, r.err, best_err)
-        best_it[better] = k
-        iterations.append({"iteration": k, "error": math.sqrt(r.total / total_sq), "eq14": r.total,
-                           "chi2": r.total_chi2, "elapsed_s": round(clock() - t0, 4)})
-        if on_iteration is not None:
-            on_iteration(k, iterations[-1]["error"], iterations[-1]["elapsed_s"])
-
-    record(0, cur)
-    # the joint fit's sigma search needs S(sigma) at the nodes only where a lobe can be measured (a usable T_both
-    # observation); the fixed-lobe fits elsewhere gather S at their own sigma (gathered_s)
-    lobe_points = (usable & (obs.cls == T_BOTH)).any(axis=0)
-    nodes = sigma_nodes(local)
-    node_gather = restrict_gather(model.gather, lobe_points) if cfg.variant == "joint" else model.gather
-    n_iter = cfg.max_iterations if cfg.variant == "paper" else cfg.joint_iterations
-    for k in range(1, n_iter + 1):
-        p = cur.params
-        if cfg.variant == "paper":
-            rho_d = diffuse_step(radiance, d, cur.incoming.e, tdiff, p[0], cfg.rho_d_max)
-            rho_s, sigma = specular_step(obs, radiance, d, e_lamp, cur.incoming.e,
-                                         partial(specular_in, model, cur.incoming), tboth, (rho_d, p[1], p[2]),
-                                         cfg.sigma_step, local.sigma_min)
-            cur = score((rho_d, rho_s, sigma))
-            record(k, cur)
-            continue
-        s_nodes = np.stack([specular_gather(node_gather, cur.incoming.powers, np.full(n, sg))
-                            for sg in nodes]).astype(np.float32)
-        # where interreflection is a negligible part of the light, its photon noise would only add a free basis
-        quiet = indirect_share(d, cur.incoming.e, usable) < cfg.min_indirect_share
-        s_nodes[:, :, quiet] = 0.0
-        terms = fit_terms(radiance, usable, sensor, obs, d, e_lamp, cur.incoming.e, s_nodes, nodes)
-        fit = joint_fit(terms, local, lobe_points)
-        dec = joint_decision(fit, terms, obs, local, (p[1], p[2]), pixels, shape, cfg,
-                             partial(gathered_s, model, cur, quiet))
-        # a point no usable observation constrains keeps its albedo (as in the paper variant's step (a)): it still
-        # reflects light onto the others, and the transport surface the scan missed takes its neighbours' values
-        observed = (fit.n_obs > 0)[:, None]
-        cand = (np.where(observed, np.clip(dec.params[0], 0.0, cfg.rho_d_max), p[0]), dec.params[1], dec.params[2])
-        trial = None
-        for h in (1.0, 0.5, 0.25):
-            trial = score(blend(p, cand, h))
-            if trial.total_chi2 <= cur.total_chi2:
-                break
-        if trial is None or trial.total_chi2 > cur.total_chi2:
-            break   # no step lowers the weighted eq. 14: the last iterate stands
-        gain = cur.total_chi2 - trial.total_chi2
-        cur = trial
-        d_state, s_state, notes = dec.diffuse_state, dec.specular_state, base_notes | dec.notes
-        record(k, cur)
-        if gain <= cfg.tolerance * (cur.total_chi2 + gain):
-            break
-    if cfg.variant == "joint":
-        # the joint solver lowers its objective for all points together (each point's light depends on the
-        # others'), so its last iterate is kept whole; picking per point among iterates would mix estimates that
-        # do not explain each other's interreflection, and where albedo and an interreflected lobe cannot be
-        # told apart, pick between them at random (measured: a bimodal +-15 % rho_d at the glossy fold)
-        best, best_err = cur.params, cur.err
-        best_it[:] = iterations[-1]["iteration"]
-    share = indirect_share(d, cur.incoming.e, usable)
-    capped = (best[0] >= cfg.rho_d_max * (1 - 1e-9)).any(axis=1)
-    unreliable = capped | (share > cfg.max_indirect_share) | ~np.isfinite(best_err)
-    notes = np.asarray(notes, np.uint32) | np.where(unreliable, NOTE_DIVERGED, 0).astype(np.uint32)
-    rho_d, rho_s, sigma = (np.nan_to_num(x, nan=0.0, posinf=0.0) for x in best)
-    sigma = np.where(sigma > 0, sigma, local.sigma_default)
-    return PhotonResult(rho_d, rho_s, sigma, np.asarray(d_state, np.uint32), np.asarray(s_state, np.uint32), notes,
-                        iterations, best_it, share)
+    prob = photon_problem(obs, images, sensor, model, local)
+    params = starting_params(initial, np.asarray(states[1]) == ESTIMATED, obs.pixels, shape, cfg)
+    cur = prob.score(params)
+    log = IterationLog(tuple(x.copy() for x in params), cur.err.copy(), np.zeros(prob.radiance.shape[1], np.int64),
+                       float(np.sum(prob.radiance**2)) or 1.0, t0, clock, on_iteration)
+    log.record(0, cur)
+    kept = tuple(np.array(x) for x in states)
+    if cfg.variant == "paper":
+        cur = paper_iteration(prob, cur, log, cfg, local)
+    else:
+        cur, kept = joint_solver(prob, cur, log, cfg, local, shape, kept, clipped_notes(obs, images, sensor))
+    return photon_result(prob, cur, log, kept, cfg, local)
 
 
 def clipped_notes(obs: Observations, images: np.ndarray, sensor: SensorConfig) -> np.ndarray:
