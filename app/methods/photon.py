@@ -13,8 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from app.methods.prepared import MethodOutput, Prepared, at_points, captured_radiance, fill_and_flag
-from app.methods.radiosity import gap_test
+from app.methods.prepared import MethodOutput, Prepared, at_points, captured_radiance, fill_and_flag, gap_test
 from estimation.core.metrics import image_error
 from estimation.core.rerender import render_direct
 from estimation.core.states import ESTIMATED, NOTE_DIVERGED, diffuse_state, specular_state
@@ -59,8 +58,7 @@ def transport_mesh(prep: Prepared, cfg: PhotonConfig) -> GridMesh:
     straight = (cfg.straight_jump, cfg.straight_turn_deg) if cfg.straight_turn_deg > 0 else None
     if straight is None and (cfg.depth_jump == 0 or cfg.depth_jump == rig.depth_jump):
         return prep.mesh
-    return range_to_mesh(prep.session.read_range(), rig, depth_jump=cfg.depth_jump or rig.depth_jump,
-                         straight=straight)
+    return range_to_mesh(prep.range_image, rig, depth_jump=cfg.depth_jump or rig.depth_jump, straight=straight)
 
 
 def photon_model(prep: Prepared, cfg: PhotonConfig, proposal: tuple[np.ndarray, np.ndarray, np.ndarray]

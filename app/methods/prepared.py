@@ -30,6 +30,7 @@ from estimation.planning.scene_analysis import (
     interreflection_possible,
     usable_for_coverage,
 )
+from estimation.radiosity.formfactors import GapTest
 
 
 class PipelineError(ValueError):
@@ -44,6 +45,7 @@ class Prepared:
     mesh: GridMesh
     obs: Observations
     images: np.ndarray                  # [P, N, 3] recorded values in the order of obs.lamps
+    range_image: np.ndarray             # [R, C] the session's range scan (read once; the methods' other meshes)
     surface: np.ndarray                 # [R, C] pixels with a usable range value
     wall_s: dict[str, float]
     skipped: list[dict]                 # {"stage", "why", "saved_s", "saved_how"} per stage left out
@@ -137,8 +139,16 @@ def prepare(session: Session, prune: bool = True, lamps: Sequence[int] | None = 
     t0 = time.perf_counter()
     analysis = analyse_scene(mesh, obs, images, rig.sensor, hemisphere=hemisphere)
     wall["scene_analysis"] = time.perf_counter() - t0
-    return Prepared(session, mesh, obs, images, valid_range(rng, rig), wall, skipped, analysis, prune,
+    return Prepared(session, mesh, obs, images, rng, valid_range(rng, rig), wall, skipped, analysis, prune,
                     tuple(dropped))
+
+
+def gap_test(prep: Prepared) -> GapTest:
+    """Rays are followed inside the object cylinder and tested against the range scan's free space (methods II
+    and III)."""
+    rig = prep.session.rig
+    pitch = max((rig.z_max - rig.z_min) / rig.n_rows, 2 * np.pi * rig.object_radius / rig.n_cols)
+    return GapTest(prep.range_image, rig, margin=2 * pitch, start=3 * pitch)
 
 
 def to_maps(prep: Prepared, values: np.ndarray, fill_value: float = np.nan) -> np.ndarray:

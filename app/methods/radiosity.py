@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from app.methods.local import run_local
-from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, state_map, to_maps
+from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, gap_test, state_map, to_maps
 from app.session import atomic
 from app.session.store import RESULTS_DIR
 from estimation.core.fill import fill
@@ -25,7 +25,7 @@ from estimation.core.rerender import render_direct
 from estimation.core.states import NOT_ESTIMABLE, NOTE_DIVERGED
 from estimation.core.surface import GridMesh, range_to_mesh
 from estimation.local import LocalConfig
-from estimation.radiosity.formfactors import FormFactors, GapTest, cache_key, form_factors, from_arrays, to_arrays
+from estimation.radiosity.formfactors import FormFactors, cache_key, form_factors, from_arrays, to_arrays
 from estimation.radiosity.interreflection import (
     RadiosityScene,
     Rerendered,
@@ -67,14 +67,7 @@ def radiosity_mesh(prep: Prepared, cfg: RadiosityConfig) -> GridMesh:
     """The surface the form factors are cast on: the range grid with radiosity.depth_jump (0: the rig's mesh)."""
     if cfg.depth_jump == 0:
         return prep.mesh
-    return range_to_mesh(prep.session.read_range(), prep.session.rig, depth_jump=cfg.depth_jump)
-
-
-def gap_test(prep: Prepared) -> GapTest:
-    """Rays are followed inside the object cylinder and tested against the range scan's free space."""
-    rig = prep.session.rig
-    pitch = max((rig.z_max - rig.z_min) / rig.n_rows, 2 * np.pi * rig.object_radius / rig.n_cols)
-    return GapTest(prep.session.read_range(), rig, margin=2 * pitch, start=3 * pitch)
+    return range_to_mesh(prep.range_image, prep.session.rig, depth_jump=cfg.depth_jump)
 
 
 def session_form_factors(prep: Prepared, mesh: GridMesh, patches: Patches, cfg: RadiosityConfig,
