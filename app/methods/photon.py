@@ -14,8 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from app.methods.events import Emitter, Stage
-from app.methods.prepared import MethodOutput, Prepared, at_points, captured_radiance, fill_and_flag
-from app.methods.radiosity import gap_test
+from app.methods.prepared import MethodOutput, Prepared, at_points, captured_radiance, fill_and_flag, gap_test
 from estimation.core.metrics import image_error
 from estimation.core.rerender import render_direct
 from estimation.core.states import ESTIMATED, NOTE_DIVERGED, diffuse_state, specular_state
@@ -60,8 +59,7 @@ def transport_mesh(prep: Prepared, cfg: PhotonConfig) -> GridMesh:
     straight = (cfg.straight_jump, cfg.straight_turn_deg) if cfg.straight_turn_deg > 0 else None
     if straight is None and (cfg.depth_jump == 0 or cfg.depth_jump == rig.depth_jump):
         return prep.mesh
-    return range_to_mesh(prep.session.read_range(), rig, depth_jump=cfg.depth_jump or rig.depth_jump,
-                         straight=straight)
+    return range_to_mesh(prep.range_image, rig, depth_jump=cfg.depth_jump or rig.depth_jump, straight=straight)
 
 
 def photon_model(prep: Prepared, cfg: PhotonConfig, proposal: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -70,10 +68,9 @@ def photon_model(prep: Prepared, cfg: PhotonConfig, proposal: tuple[np.ndarray, 
     rig, obs = prep.session.rig, prep.obs
     gains = rig.intensity * rig.lamp_gains[obs.lamps]
     point_vertex = prep.mesh.pixel_vertex.reshape(-1)[obs.pixels]
-    return build_photon_model(prep.mesh, point_vertex, obs.view, rig, obs.lamps, gains, proposal, cfg.photons,
-                              cfg.bins_for(rig.n_cols), cfg.max_reflections, cfg.radius, cfg.cos_compat,
-                              cfg.open_rays, cfg.area_samples, cfg.seed, cfg.stride_for(rig.n_cols),
-                              cfg.gap_cap, gap_test(prep), transport_mesh(prep, cfg))
+    return build_photon_model(prep.mesh, point_vertex, obs.view, rig, obs.lamps, gains, proposal,
+                              config=cfg.photon_map(rig.n_cols), gap_test=gap_test(prep),
+                              transport=transport_mesh(prep, cfg))
 
 
 def render_full(prep: Prepared, model: PhotonModel, params: tuple[np.ndarray, np.ndarray, np.ndarray]
