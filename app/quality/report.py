@@ -317,7 +317,7 @@ def expected_figures(session: Session, results: list[MethodResult]) -> int:
     """How many figures write_report draws for these results (for its progress fraction)."""
     if not results:
         return 0
-    curves = sum(1 for r in results if iteration_series(r.report.get("iterations")))
+    curves = sum(1 for r in results if iteration_series(r.report.extra.get("iterations")))
     held = any(p in session.captured_lamps() for p in session.held_out)
     return 4 + len(results) + curves + int(held)
 
