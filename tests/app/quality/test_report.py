@@ -101,5 +101,6 @@ def test_a_malformed_report_json_is_a_one_line_error_naming_the_file(session, tm
     data["skipped"] = ["shadow rays"]
     file.write_text(json.dumps(data))
     assert main(["report", str(copy), "--out", str(tmp_path / "out")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and str(file) in err and "skipped[0]" in err
+    errors = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("report: ")]  # progress
+    assert len(errors) == 1 and errors[0].startswith("refscan: error: ") and str(file) in errors[0]
+    assert "skipped[0]" in errors[0]
