@@ -17,8 +17,8 @@ from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
 from app.configs import rig_for
+from app.methods.method_report import MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
-from app.methods.report import MethodReport
 from app.quality import bench, bench_acquire, sweep
 from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version

@@ -10,7 +10,7 @@ from matplotlib import colormaps
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.figure import Figure
 
-from app.methods.report import MethodReport
+from app.methods.method_report import MethodReport
 from estimation.core.rig import RigConfig
 from estimation.core.states import STATE_NAMES, overall_state
 

@@ -10,7 +10,7 @@ import numpy as np
 from app.acquisition.planning import PlanOutcome, plan_range, replan
 from app.gui.imaging import auto_exposure, tone_map
 from app.gui.steps import Step, session_steps
-from app.methods.report import MethodReport
+from app.methods.method_report import MethodReport
 from app.session.store import REPORT, RESULTS_DIR, Session
 from estimation.core.rig import RigConfig
 from estimation.core.surface import range_to_mesh

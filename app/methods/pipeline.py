@@ -15,10 +15,10 @@ import numpy as np
 from app.configs import ESTIMATION, check_config, configs_dir, load_config, read_config
 from app.methods.events import Emitter, EstimationSink, Stage, emitter, silent
 from app.methods.local import run_local
+from app.methods.method_report import Coverage, FullPathTimes, ImageError, MethodReport, SkippedStage, TruthError
 from app.methods.photon import forward_photon, run_photon
 from app.methods.prepared import MethodOutput, PipelineError, Prepared, captured_radiance, coverage, prepare
 from app.methods.radiosity import forward_radiosity, run_radiosity
-from app.methods.report import Coverage, FullPathTimes, ImageError, MethodReport, SkippedStage, TruthError
 from app.methods.savings import method_seconds_on_sample
 from app.session.publish import publish_results
 from app.session.store import REPORT, RESULTS_DIR, Session
@@ -26,6 +26,7 @@ from estimation.core.metrics import image_error, parameter_errors
 from estimation.core.states import ESTIMATED, diffuse_state, specular_state
 from estimation.local import LocalConfig, local_config_from_dict
 from estimation.photon.inverse import PhotonConfig, photon_config_from_dict
+from estimation.planning.planner import planner_config_from_dict
 from estimation.radiosity.solve import RadiosityConfig, radiosity_config_from_dict
 
 METHOD_ALIASES = {"local": "local", "i": "local", "radiosity": "radiosity", "ii": "radiosity",
@@ -52,8 +53,10 @@ def load_estimation_config(path: str | Path | None = None) -> EstimationConfig:
 
 def estimation_config_from_dict(data: dict) -> EstimationConfig:
     """The config from parsed estimation TOML (plain dicts, as a batch job ships it to its workers); as strict as
-    the file: tables of another kind or unknown ones are errors."""
+    the file: tables of another kind or unknown ones are errors, and so are unknown keys in every table, [planner]
+    included (its owner, the planner, reads it; it is checked here so that no run starts on a misspelt file)."""
     check_config(data, ESTIMATION)
+    planner_config_from_dict(data)
     return EstimationConfig(local=local_config_from_dict(data.get("local", {})),
                             radiosity=radiosity_config_from_dict(data.get("radiosity", {})),
                             photon=photon_config_from_dict(data.get("photon", {})))

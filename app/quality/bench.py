@@ -13,8 +13,8 @@ from pathlib import Path
 
 from app.acquisition import planning
 from app.acquisition.simulate import SimOptions, simulate_session
+from app.methods.method_report import MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config
-from app.methods.report import MethodReport
 from app.session.store import Session
 from estimation.core.rig import RigConfig
 from sim.render import Renderer, RenderSettings

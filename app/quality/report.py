@@ -17,10 +17,10 @@ from matplotlib.figure import Figure
 
 from app.methods.events import EstimationSink, Stage, emitter
 from app.methods.forward import forward_name, predict, prepared_for, usable_values
+from app.methods.method_report import PARAMETERS, ImageError, MethodReport
 from app.methods.pipeline import EstimationConfig, load_estimation_config
 from app.methods.prepared import PipelineError
 from app.methods.relight import ViewSpec, relight_surface, render_relit, view_scene
-from app.methods.report import PARAMETERS, ImageError, MethodReport
 from app.quality.figures import (
     difference_figure,
     iteration_figure,

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from app.methods.method_report import MethodReport
 from app.methods.pipeline import METHODS, EstimationConfig, estimate_session, with_variant
 from app.methods.prepared import prepare
-from app.methods.report import MethodReport
 from app.session.store import Results, Session
 from estimation.core.observe import T_BOTH
 from estimation.core.rig import RigConfig

@@ -6,8 +6,8 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
+from app.methods.method_report import MethodReport
 from app.methods.pipeline import METHODS, EstimationConfig, estimate_session, load_estimation_config
-from app.methods.report import MethodReport
 from app.quality.bench import simulated_bench_session
 from app.quality.figures import pareto_figure, save_figure
 from app.session.store import Session

@@ -116,6 +116,12 @@ def test_misspelt_planner_key_is_an_estimation_error_naming_it(tmp_path):
         load_planner_config(path)
 
 
+def test_misspelt_planner_key_stops_an_estimation_run_before_it_starts(tmp_path):
+    path = edited(tmp_path, "estimation.toml", "stop_fraction = ", "stop_frac = ")
+    with pytest.raises(EstimationConfigError, match=r"unknown key planner\.stop_frac; valid keys: method, "):
+        load_estimation_config(path)
+
+
 @pytest.mark.parametrize(("name", "kind"), [(n, k) for n in SHIPPED for k in (RIG, ESTIMATION, LAB)
                                             if SHIPPED[n] != k])
 def test_config_of_the_wrong_kind_is_refused_by_name(name, kind):

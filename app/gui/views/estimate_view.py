@@ -29,7 +29,7 @@ from app.gui.figures import draw_estimates
 from app.gui.knobs import KnobForm
 from app.gui.plot_canvas import PlotCanvas
 from app.methods.events import EstimationEvent
-from app.methods.report import MethodReport
+from app.methods.method_report import MethodReport
 
 KNOWN_METHODS = (("local", "I local (3)"), ("radiosity", "II radiosity (4)"), ("photon", "III photon mapping (5)"))
 COLUMNS = ("method", "variant", "run time s", "image error mean", "image error var", "rel. RMSE", "rho_d err",

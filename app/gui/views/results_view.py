@@ -8,7 +8,7 @@ from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QVBoxLayout, QWidg
 
 from app.gui.figures import draw_params
 from app.gui.plot_canvas import PlotCanvas
-from app.methods.report import MethodReport, ReportError
+from app.methods.method_report import MethodReport, ReportError
 from app.session.store import Results
 from estimation.core.rig import RigConfig
 from estimation.core.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state, specular_state

@@ -8,7 +8,7 @@ import pytest
 
 from app.acquisition.simulate import SimOptions, simulate_session
 from app.cli.main import main
-from app.methods.report import MethodReport, ReportError
+from app.methods.method_report import MethodReport, ReportError
 from app.session.store import Session
 from estimation.core.rig import RigConfig
 
