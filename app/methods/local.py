@@ -7,11 +7,9 @@ import time
 import numpy as np
 
 from app.methods.events import Emitter, silent
-from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, state_map, to_maps
+from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, fill_function
 from app.methods.savings import specular_fit_seconds
-from estimation.core.fill import fill
 from estimation.core.rerender import render_direct
-from estimation.core.states import NOT_ESTIMABLE
 from estimation.local import LocalConfig, estimate_local
 
 
@@ -21,13 +19,9 @@ def run_local(prep: Prepared, cfg: LocalConfig, events: Emitter | None = None) -
     wall = {}
     t0 = time.perf_counter()
 
-    def fill_points(rho_d: np.ndarray, state: np.ndarray) -> np.ndarray:
-        filled, st = fill(to_maps(prep, rho_d), state_map(prep, state), prep.surface, cfg.window, 0.0)
-        filled = np.where((st == NOT_ESTIMABLE)[..., None], np.nan, filled)   # nothing to fill from
-        return filled.reshape(-1, 3)[prep.obs.pixels]
-
     points = specular_points(prep, cfg)
-    res = estimate_local(prep.obs, prep.images, prep.session.rig.sensor, cfg, fill_points, specular=points)
+    res = estimate_local(prep.obs, prep.images, prep.session.rig.sensor, cfg, fill_function(prep, cfg.window),
+                         specular=points)
     wall["local"] = time.perf_counter() - t0
     skipped = []
     if points is not None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -194,6 +194,15 @@ def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: n
     note_map[prep.obs.pixels] = notes
     flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
     return {"rho_d": rho_d_map, "rho_s": spec_f[..., :3], "sigma": spec_f[..., 3]}, flags
+
+
+def fill_function(prep: Prepared, window: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The 3.2 fill of per-point rho_d [N, 3] given their states, NaN where nothing can fill it (methods I and II)."""
+    def fill_points(rho_d: np.ndarray, state: np.ndarray) -> np.ndarray:
+        filled, st = fill(to_maps(prep, rho_d), state_map(prep, state), prep.surface, window, 0.0)
+        filled = np.where((st == NOT_ESTIMABLE)[..., None], np.nan, filled)   # nothing to fill from
+        return filled.reshape(-1, 3)[prep.obs.pixels]
+    return fill_points
 
 
 def coverage(flags: np.ndarray) -> dict:

@@ -10,20 +10,18 @@ from __future__ import annotations
 
 import time
 import zipfile
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from app.methods.events import Emitter, Stage, silent
 from app.methods.local import run_local
-from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, gap_test, state_map, to_maps
+from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, fill_function, gap_test
 from app.session import atomic
 from app.session.store import RESULTS_DIR
-from estimation.core.fill import fill
 from estimation.core.raycast import RayCaster
 from estimation.core.rerender import render_direct
-from estimation.core.states import NOT_ESTIMABLE, NOTE_DIVERGED
+from estimation.core.states import NOTE_DIVERGED
 from estimation.core.surface import GridMesh, range_to_mesh
 from estimation.local import LocalConfig
 from estimation.radiosity.formfactors import FormFactors, cache_key, form_factors, from_arrays, to_arrays
@@ -166,15 +164,6 @@ def solver_report(fwd: Rerendered, cfg: RadiosityConfig) -> dict:
             "residuals": fwd.residuals, "max_residual": max(fwd.residuals, default=0.0), "methods": fwd.methods,
             "converged": all(m != "single-bounce" for m in fwd.methods), "untrusted_points": int(fwd.untrusted.sum()),
             "albedo_clipped_patches": fwd.clipped_albedo, "rho_max": cfg.rho_max, "tol": cfg.tol}
-
-
-def fill_function(prep: Prepared, window: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """3.2 fill of per-point rho_d, NaN where nothing can fill it (as method I's)."""
-    def fill_points(rho_d: np.ndarray, state: np.ndarray) -> np.ndarray:
-        filled, st = fill(to_maps(prep, rho_d), state_map(prep, state), prep.surface, window, 0.0)
-        filled = np.where((st == NOT_ESTIMABLE)[..., None], np.nan, filled)
-        return filled.reshape(-1, 3)[prep.obs.pixels]
-    return fill_points
 
 
 def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, done: dict[str, MethodOutput],
