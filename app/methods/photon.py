@@ -146,15 +146,10 @@ def run_photon(prep: Prepared, cfg: PhotonConfig, local: LocalConfig, done: dict
     return MethodOutput(maps, flags, predicted, wall, report)
 
 
-def iteration_limit(cfg: PhotonConfig) -> int:
-    """The most iterations the variant runs (after iteration 0, the initial values)."""
-    return cfg.max_iterations if cfg.variant == "paper" else cfg.joint_iterations
-
-
 def iteration_event(events: Emitter, cfg: PhotonConfig, k: int, error: float) -> None:
     """The event of iteration k: its relative error, placed at 40% + 50% k / limit of method III's part."""
     events.emit(Stage.ITERATION, f"photon {cfg.variant} iteration {k}: relative error {error:.5f}",
-                at=0.4 + 0.5 * k / iteration_limit(cfg), iteration=k, error=error)
+                at=0.4 + 0.5 * k / cfg.iteration_limit, iteration=k, error=error)
 
 
 TABLE3_RENDERER = ("every method's estimate rendered with all interreflections by method III's photon map (exact "

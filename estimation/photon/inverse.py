@@ -143,6 +143,11 @@ class PhotonConfig:
         """Lamp-angle bins for a scan of n_cols columns (column_bins, or n_cols when 0 or more than n_cols)."""
         return n_cols if self.column_bins == 0 or self.column_bins >= n_cols else self.column_bins
 
+    @property
+    def iteration_limit(self) -> int:
+        """The most iterations the variant runs after iteration 0 (the initial values)."""
+        return self.max_iterations if self.variant == "paper" else self.joint_iterations
+
     def photon_map(self, n_cols: int) -> PhotonMapConfig:
         """The forward model's knobs for a scan of n_cols columns (bins_for, stride_for)."""
         return PhotonMapConfig(photons=self.photons, bins=self.bins_for(n_cols), max_reflections=self.max_reflections,
@@ -690,7 +695,7 @@ class IterationLog:
 def paper_iteration(prob: Problem, cur: Rendered, log: IterationLog, cfg: PhotonConfig,
                     local: LocalConfig) -> Rendered:
     """Seed paper 5.2, Fig. 19: per iteration (a) diffuse_step on T_diff, then (b) specular_step on T_both."""
-    for k in range(1, cfg.max_iterations + 1):
+    for k in range(1, cfg.iteration_limit + 1):
         p = cur.params
         rho_d = diffuse_step(prob.radiance, prob.d, cur.incoming.e, prob.tdiff, p[0], cfg.rho_d_max)
         rho_s, sigma = specular_step(prob.obs, prob.radiance, prob.d, prob.e_lamp, cur.incoming.e,
@@ -745,7 +750,7 @@ def joint_solver(prob: Problem, cur: Rendered, log: IterationLog, cfg: PhotonCon
     lobe_points = prob.tboth.any(axis=0)
     nodes = sigma_nodes(local)
     node_gather = restrict_gather(prob.model.gather, lobe_points)
-    for k in range(1, cfg.joint_iterations + 1):
+    for k in range(1, cfg.iteration_limit + 1):
         cand, dec = joint_step(prob, cur, cfg, local, shape, lobe_points, nodes, node_gather)
         trial = line_search(prob, cur, cand)
         if trial is None:
