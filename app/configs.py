@@ -43,7 +43,10 @@ ERRORS: dict[str, type[ConfigError]] = {RIG: RigConfigError, ESTIMATION: Estimat
 
 def configs_dir() -> Path:
     """The folder of the shipped default configs (rig.toml, estimation.toml, lab-sim.toml, lab-example.toml)."""
-    return Path(str(resources.files(DEFAULT_CONFIGS)))
+    try:
+        return Path(str(resources.files(DEFAULT_CONFIGS)))
+    except ModuleNotFoundError:  # a source checkout on sys.path without an install: the checkout's configs/
+        return Path(__file__).resolve().parent.parent / "configs"
 
 
 def config_kind(data: Mapping[str, Any]) -> str | None:
