@@ -17,7 +17,7 @@ from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
 from app.configs import rig_for
-from app.methods.method_report import MethodReport
+from app.methods.method_report import ImageError, MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
 from app.quality import bench, bench_acquire, sweep
 from app.quality.report import format_outcome, write_report
@@ -167,10 +167,13 @@ def format_reports(reports: dict[str, MethodReport]) -> str:
     def pct(x: float | None) -> str:
         return f"{100 * x:8.2f}%" if x is not None else f"{'-':>9}"
 
+    def num(x: float | None) -> str:
+        return f"{x:9.3f}" if x is not None else f"{'-':>9}"
+
     for name, r in reports.items():
-        img = r.image_error
+        img = r.image_error or ImageError(None, None, None)     # None: no usable pixel to re-render
         rel = [r.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")]
-        lines.append(f"{name:<10} {r.wall_s['total']:8.2f} {img.mean:9.3f} {img.variance:9.3f} "
+        lines.append(f"{name:<10} {r.wall_s['total']:8.2f} {num(img.mean)} {num(img.variance)} "
                      f"{pct(img.relative_rmse)} {pct(rel[0])} {pct(rel[1])} {pct(rel[2])} "
                      f"{pct(r.coverage.estimated)}")
     lines.append("img mean/var: |captured - re-rendered| summed over RGB, 0-255 = each capture's 99.9th percentile;"

@@ -103,15 +103,19 @@ def _by_time(reports: dict[str, MethodReport]) -> list[tuple[str, MethodReport]]
 
 def draw_image_error(ax, reports: dict[str, MethodReport]) -> None:
     """Table 3's image error of each method against its run time."""
-    for name, r in _by_time(reports):
-        t, e = r.wall_s["total"], r.image_error.mean
+    drawn = [(name, r.wall_s["total"], r.image_error.mean) for name, r in _by_time(reports)
+             if r.image_error is not None and r.image_error.mean is not None]
+    for name, t, e in drawn:
         ax.plot([t], [e], "o", ms=8)
         ax.annotate(name, (t, e), textcoords="offset points", xytext=(6, 4), fontsize=9)
+    if not drawn:
+        ax.text(0.5, 0.5, "no image error:\nno usable pixel was re-rendered", transform=ax.transAxes, ha="center",
+                va="center", color="0.4")
     ax.set_xlabel("run time (s)")
     ax.set_ylabel("mean |captured - re-rendered|\n(RGB sum, 0-255 scale)")
     ax.set_title("image error against run time", fontsize=10)
     t_max = max((r.wall_s["total"] for r in reports.values()), default=1.0)
-    e_max = max((r.image_error.mean for r in reports.values()), default=1.0)
+    e_max = max((e for _, _, e in drawn), default=1.0)
     ax.set_xlim(-0.05 * t_max, 1.35 * t_max + 1e-3)
     ax.set_ylim(0, 1.25 * e_max + 1e-6)
     ax.grid(alpha=0.3)

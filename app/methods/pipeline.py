@@ -224,13 +224,11 @@ def skip_savings(prep: Prepared, method: str, cfg: EstimationConfig, own: list[d
                                   "this session in an earlier run, minus this run's method time")
         elif "saved_s" not in entry and estimate and prep.prune:
             try:
-                full = method_seconds_on_sample(prep.session, prep.obs.lamps.tolist(),
-                                                lambda p: _timed_method(p, method, cfg, before),
-                                                lambda s: prepare(s, prune=False))
+                full, how = method_seconds_on_sample(prep.session, prep.obs.lamps.tolist(),
+                                                     lambda p: _timed_method(p, method, cfg, before),
+                                                     lambda s: prepare(s, prune=False))
                 entry["saved_s"] = round(max(0.0, full - method_s), 4)
-                entry["saved_how"] = ("timed samples: the method's full path (nothing left out) on every 6th and "
-                                      "every 3rd row and column of the session, extrapolated linearly in the "
-                                      "pixel count, minus this run's method time")
+                entry["saved_how"] = f"{how}, minus this run's method time"
             except (ValueError, OSError, ArithmeticError) as e:
                 entry["saved_s"] = None
                 entry["saved_how"] = f"not estimated: the timed sample failed ({str(e).splitlines()[0][:120]})"
@@ -250,6 +248,8 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
     skips); prune=False runs the full path. With savings, a skip a method reports without its time saved is
     timed on a pixel subsample of the session's full path (app/methods/savings.py).
     """
+    for method in methods:
+        session.results_dir(method)                  # a symlinked or escaping results folder: refused before any work
     em = emitter(events, cancel)
     parts = 1 + len(methods)                         # the observation geometry, then each method: equal parts
     t_all = time.perf_counter()

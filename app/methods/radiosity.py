@@ -18,7 +18,6 @@ from app.methods.events import Emitter, Stage, silent
 from app.methods.local import run_local
 from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, fill_function, gap_test
 from app.session import atomic
-from app.session.store import RESULTS_DIR
 from estimation.core.raycast import RayCaster
 from estimation.core.rerender import render_direct
 from estimation.core.states import NOTE_DIVERGED
@@ -41,7 +40,7 @@ CACHE_NAME = "form_factors.npz"
 
 def cache_path(prep: Prepared) -> Path:
     """Where a session keeps its form factors: results/radiosity/form_factors.npz."""
-    return Path(prep.session.path) / RESULTS_DIR / "radiosity" / CACHE_NAME
+    return prep.session.results_dir("radiosity") / CACHE_NAME
 
 
 def load_form_factors(path: Path, key: str) -> FormFactors | None:

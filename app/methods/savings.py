@@ -97,18 +97,37 @@ def decimated_session(session: Session, lamps: Sequence[int], out: Path, step: i
     return sample
 
 
+def sample_steps(rig: RigConfig, steps: tuple[int, ...]) -> tuple[int, ...]:
+    """The decimation steps that leave a valid rig (>= 2 rows, >= 3 columns); () when the session is too small."""
+    return tuple(s for s in steps if rig.n_rows // s >= 2 and rig.n_cols // s >= 3)
+
+
 def method_seconds_on_sample(session: Session, lamps: Sequence[int], run: Callable[[object], float],
-                             prepare_full: Callable[[Session], object], steps: tuple[int, int] = (6, 3)) -> float:
-    """Seconds a method's full path would take: timed on two pixel subsamples, extrapolated to the session.
+                             prepare_full: Callable[[Session], object], steps: tuple[int, int] = (6, 3)
+                             ) -> tuple[float, str]:
+    """Seconds a method's full path would take, and how they were found: timed on pixel subsamples.
 
     Every step-th row and column for each step; t = a + b * pixels is fitted to the two runs, so a cost that
-    does not grow with the pixels (a photon count) is not scaled up. run(prepared) runs the method and returns
-    its seconds; prepare_full(session) prepares with nothing left out.
+    does not grow with the pixels (a photon count) is not scaled up. A session too small for two subsamples is
+    timed whole (it is as cheap as a sample). run(prepared) runs the method and returns its seconds;
+    prepare_full(session) prepares with nothing left out.
     """
+    usable = sample_steps(session.rig, steps)
+    if len(usable) < len(steps):
+        usable = (1,)
     sizes, seconds = [], []
     with tempfile.TemporaryDirectory(prefix="refscan-sample-") as tmp:
-        for step in steps:
+        for step in usable:
             sample = decimated_session(session, lamps, Path(tmp) / f"sample-{step}", step)
             seconds.append(run(prepare_full(sample)))
             sizes.append(sample.rig.n_rows * sample.rig.n_cols)
-    return linear_extrapolation(sizes, seconds, session.rig.n_rows * session.rig.n_cols)
+    if len(usable) == 1:
+        return seconds[0], "timed: the method's full path (nothing left out) on the whole session"
+    how = (f"timed samples: the method's full path (nothing left out) on every {' and every '.join(map(_nth, usable))}"
+           " row and column of the session, extrapolated linearly in the pixel count")
+    return linear_extrapolation(sizes, seconds, session.rig.n_rows * session.rig.n_cols), how
+
+
+def _nth(k: int) -> str:
+    """6 -> '6th', 3 -> '3rd'."""
+    return f"{k}{ {1: 'st', 2: 'nd', 3: 'rd'}.get(k if k < 20 else k % 10, 'th')}"

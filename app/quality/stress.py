@@ -56,6 +56,7 @@ class Case:
     name: str
     build: Callable[[Path], Session]
     judge: Callable[[Session, dict[str, Results]], tuple[bool, str]]
+    as_cli: bool = False     # estimate as `refscan estimate` does (with the savings samples), not savings=False
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,22 @@ def holes_and_spikes(session: Session) -> tuple[np.ndarray, np.ndarray]:
     r[spikes] += 0.03
     session.write_range(r.astype(np.float32))
     return holes, spikes
+
+
+def saturate_all(img: np.ndarray, rng: np.random.Generator, surface: np.ndarray) -> np.ndarray:
+    """Every surface pixel at the sensor's saturation value (an exposure far too long)."""
+    img[surface] = RigConfig().sensor.saturation
+    return img
+
+
+def keep_one_pixel(session: Session) -> None:
+    """Cut range.exr down to one surface pixel (the middle one): an object one pixel large."""
+    r = session.read_range()
+    surface = np.argwhere(np.isfinite(r))
+    i, j = surface[len(surface) // 2]
+    one = np.full_like(r, np.nan)
+    one[i, j] = r[i, j]
+    session.write_range(one)
 
 
 # ---------------------------------------------------------------- judging
@@ -392,6 +409,24 @@ def judge_unmeasurable(session: Session, results: dict[str, Results]) -> tuple[b
         f"{measurable} measurable points; specular fit skipped: {skipped}; specular estimated px {est}")
 
 
+def judge_degenerate(session: Session, results: dict[str, Results]) -> tuple[bool, str]:
+    """Every method ends with results; what cannot be estimated is flagged (finite values are checked for all)."""
+    missing = [m for m in ALL_METHODS if m in METHODS and not any(k.startswith(m) for k in results)]
+    shares = {k: float((overall_state(r.flags) == ESTIMATED).sum() / max(1, surface_pixels(r).sum()))
+              for k, r in results.items()}
+    n = int(max(surface_pixels(r).sum() for r in results.values()))
+    return not missing, (f"{session.rig.n_rows}x{session.rig.n_cols}, {n} surface px; estimated "
+                         + ", ".join(f"{k} {_pct(v)}" for k, v in shares.items())
+                         + (f"; no results from {', '.join(missing)}" if missing else ""))
+
+
+def judge_saturated(session: Session, results: dict[str, Results]) -> tuple[bool, str]:
+    """Every capture saturated: results from every method, and no pixel claims an estimate from clipped data."""
+    ok, figure = judge_degenerate(session, results)
+    claimed = {k: int((diffuse_state(r.flags) == ESTIMATED).sum()) for k, r in results.items()}
+    return ok and not any(claimed.values()), f"{figure}; rho_d estimated px {claimed}"
+
+
 def cases() -> tuple[Case, ...]:
     """The stress suite, in the order printed."""
     ring = [0, 11, 24, 29, 35, 48, 59]
@@ -401,6 +436,11 @@ def cases() -> tuple[Case, ...]:
     def range_build(out: Path) -> Session:
         s = render_session(out, sphere(), spread)
         masks["holes"], masks["spikes"] = holes_and_spikes(s)
+        return s
+
+    def one_pixel(out: Path) -> Session:
+        s = render_session(out, sphere(), spread)
+        keep_one_pixel(s)
         return s
 
     def damaged(fn: Callable) -> Callable[[Path], Session]:
@@ -430,6 +470,12 @@ def cases() -> tuple[Case, ...]:
         Case("a single captured lamp", lambda o: render_session(o, sphere(), [29]), per_variant(judge_single)),
         Case("no pixel specular-measurable (45-deg cone)", lambda o: render_session(o, cone(), spread),
              judge_unmeasurable),
+        Case("every capture saturated", damaged(saturate_all), judge_saturated, as_cli=True),
+        Case("a single surface pixel", one_pixel, judge_degenerate, as_cli=True),
+        Case("a 2x3 session (the smallest rig)", lambda o: render_session(o, sphere(), spread, rows=2, cols=3),
+             judge_degenerate, as_cli=True),
+        Case("an 8x8 session", lambda o: render_session(o, sphere(), spread, rows=8, cols=8), judge_degenerate,
+             as_cli=True),
     )
 
 
@@ -447,8 +493,8 @@ def run_case(case: Case, root: Path, cfg: EstimationConfig) -> CaseResult:
         folder = root / "".join(c if c.isalnum() else "_" for c in case.name)
         session = case.build(folder)
         twin = Session.open(shutil.copytree(session.path, folder.with_name(folder.name + "-" + other)))
-        estimate_session(session, methods, cfg, savings=False)
-        estimate_session(twin, ["local"], with_variant(cfg, other), savings=False)
+        estimate_session(session, methods, cfg, savings=case.as_cli)
+        estimate_session(twin, ["local"], with_variant(cfg, other), savings=case.as_cli)
         results = {f"local ({cfg.local.variant})": session.read_results("local"),
                    **{m: session.read_results(m) for m in methods if m != "local"},
                    f"local ({other})": twin.read_results("local")}

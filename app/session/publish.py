@@ -14,13 +14,13 @@ import os
 import numpy as np
 
 from app.session.atomic import temp_name
-from app.session.store import PARAMS, REPORT, RESULTS_DIR, Session
+from app.session.store import PARAMS, REPORT, Session
 
 
 def publish_results(session: Session, method: str, maps: dict[str, np.ndarray], flags: np.ndarray,
                     report: dict) -> None:
     """Replace results/<method>/ params.exr and report.json as one step for every reader."""
-    folder = session.path / RESULTS_DIR / method
+    folder = session.results_dir(method)
     old = folder / REPORT
     aside = None
     if old.is_file() and (folder / PARAMS).is_file():

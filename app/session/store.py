@@ -13,6 +13,7 @@ import json
 import math
 import os
 import re
+import time
 import tomllib
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -44,6 +45,10 @@ _SHA256 = re.compile(r"[0-9a-f]{64}")
 _METHOD = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 _BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 _INT64 = (-(2**63), 2**63 - 1)
+# read_results: a reader that meets a rewrite in progress (publish_results) tries again this many times, pausing
+# between tries; a rewrite takes milliseconds (two renames and one EXR write), so 10 x 0.1 s outlasts any of them
+RESULT_READ_TRIES = 10
+RESULT_READ_PAUSE_S = 0.1
 
 
 class SessionError(ValueError):
@@ -357,24 +362,54 @@ class Session:
             report_text = _json_dumps(report, indent=2) + "\n"
         except (TypeError, ValueError) as e:
             raise self._err(f"{RESULTS_DIR}/{method}/{REPORT}: report cannot be written ({e})") from None
-        (self._path / RESULTS_DIR / method).mkdir(parents=True, exist_ok=True)
+        folder = self.results_dir(method)
+        folder.mkdir(parents=True, exist_ok=True)
         self._write_params(f"{RESULTS_DIR}/{method}/{PARAMS}", params, {"flags": flags})
-        atomic.write_text(self._path / RESULTS_DIR / method / REPORT, report_text)
+        atomic.write_text(folder / REPORT, report_text)
+
+    def results_dir(self, method: str) -> Path:
+        """results/<method>/ of this session (it may not exist yet); SessionError if it or results/ is a symlink
+        or another link leads it out of the session, so no write or delete ever lands outside the session."""
+        method = self._check_method(method)
+        for relative in (RESULTS_DIR, f"{RESULTS_DIR}/{method}"):
+            if (self._path / relative).is_symlink():
+                raise self._err(f"{relative} is a symbolic link; refusing to write results through it "
+                                f"(remove the link, or move what it points to into the session)")
+        folder = self._path / RESULTS_DIR / method
+        if folder.exists() and not folder.resolve().is_relative_to(self._path.resolve()):
+            raise self._err(f"{RESULTS_DIR}/{method} leads out of the session (to {folder.resolve()}); refusing it")
+        return folder
 
     def read_results(self, method: str) -> Results:
         """A method's recorded parameter maps, flags and report."""
         method = self._check_method(method)
         name = f"{RESULTS_DIR}/{method}/{PARAMS}"
         report_name = f"{RESULTS_DIR}/{method}/{REPORT}"
-        if not (self._path / report_name).is_file():
-            raise self._err(f"{report_name} is missing")
-        ch = self._read_image(name, (*PARAM_CHANNELS, "flags"))
-        flags = ch.pop("flags")
-        try:
-            report = json.loads((self._path / report_name).read_text(encoding="utf-8"))
-        except (ValueError, OSError) as e:
-            raise self._err(f"{report_name} is not valid JSON ({_one_line(e)})") from None
-        return Results(_group_params(ch), flags, report)
+        file = self._path / report_name
+        for attempt in range(RESULT_READ_TRIES):
+            if attempt:
+                time.sleep(RESULT_READ_PAUSE_S)
+            try:
+                before = os.stat(file)
+                text = file.read_text(encoding="utf-8")
+                ch = self._read_image(name, (*PARAM_CHANNELS, "flags"))
+                after = os.stat(file)
+            except FileNotFoundError:      # report.json moved aside: a rewrite (app/session/publish.py) is under way
+                if not _rewrite_under_way(file):
+                    break
+                continue
+            if (before.st_ino, before.st_mtime_ns) != (after.st_ino, after.st_mtime_ns):
+                continue                   # a new result was published while the maps were read: read it again
+            try:
+                report = json.loads(text)
+            except ValueError as e:
+                raise self._err(f"{report_name} is not valid JSON ({_one_line(e)})") from None
+            flags = ch.pop("flags")
+            return Results(_group_params(ch), flags, report)
+        if not file.parent.is_dir() or not (file.parent / PARAMS).is_file():
+            raise self._err(f"{report_name} is missing (the method has no results)")
+        raise self._err(f"{report_name} is missing or changing: the results are being rewritten; read them again "
+                        "when the estimate has finished")
 
     def results_methods(self) -> list[str]:
         """Methods with complete results (params.exr and report.json), sorted."""
@@ -565,6 +600,13 @@ class Session:
 
 
 # ---------------------------------------------------------------- manifest validation
+
+
+def _rewrite_under_way(report: Path) -> bool:
+    """True while publish_results replaces this report: the old one sits aside under a temp name next to it."""
+    folder = report.parent
+    return folder.is_dir() and any(atomic.is_temp_file(f) and f.name.startswith(f".{report.stem}")
+                                   for f in folder.iterdir())
 
 
 def _one_line(e: BaseException) -> str:

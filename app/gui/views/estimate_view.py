@@ -29,7 +29,7 @@ from app.gui.figures import draw_estimates
 from app.gui.knobs import KnobForm
 from app.gui.plot_canvas import PlotCanvas
 from app.methods.events import EstimationEvent
-from app.methods.method_report import MethodReport
+from app.methods.method_report import ImageError, MethodReport
 
 KNOWN_METHODS = (("local", "I local (3)"), ("radiosity", "II radiosity (4)"), ("photon", "III photon mapping (5)"))
 COLUMNS = ("method", "variant", "run time s", "image error mean", "image error var", "rel. RMSE", "rho_d err",
@@ -41,12 +41,17 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
+def _num(x: float | None) -> str:
+    """A number with 3 decimals, '-' when unknown."""
+    return "-" if x is None else f"{x:.3f}"
+
+
 def report_row(name: str, r: MethodReport) -> list[str]:
     """One table row of a method's report (the columns of refscan estimate's table)."""
     rel = [r.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")]
-    img = r.image_error
-    return [name, str(r.extra.get("variant", "-")), f"{r.wall_s['total']:.2f}", f"{img.mean:.3f}",
-            f"{img.variance:.3f}", _pct(img.relative_rmse), *map(_pct, rel), _pct(r.coverage.estimated)]
+    img = r.image_error or ImageError(None, None, None)         # None: no usable pixel to re-render
+    return [name, str(r.extra.get("variant", "-")), f"{r.wall_s['total']:.2f}", _num(img.mean),
+            _num(img.variance), _pct(img.relative_rmse), *map(_pct, rel), _pct(r.coverage.estimated)]
 
 
 class EstimateView(QWidget):

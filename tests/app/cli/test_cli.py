@@ -94,3 +94,42 @@ def test_help_lists_every_command(capsys):
     out = capsys.readouterr().out
     for cmd in ("simulate", "info", "estimate", "plan", "demo", "bench"):
         assert cmd in out
+
+
+@pytest.fixture
+def saturated_session(small_session):
+    from app.quality.stress import damage_captures, saturate_all
+    damage_captures(Session.open(small_session), saturate_all)
+    return small_session
+
+
+def test_estimate_on_an_all_saturated_session_prints_its_table_without_image_errors(saturated_session, capsys):
+    code, out, err = run(capsys, "estimate", str(saturated_session), "--methods", "local,radiosity,photon")
+    assert code == 0, err
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line.split()[:1] in (["local"],
+                                                                                             ["radiosity"], ["photon"])}
+    assert set(rows) == {"local", "radiosity", "photon"}
+    assert all(r[2] == "-" and r[-1] == "0.00%" for r in rows.values())    # no image error; nothing estimated
+    assert Session.open(saturated_session).results_methods() == ["local", "photon", "radiosity"]
+
+
+def test_estimate_on_the_smallest_session_writes_every_method_s_results(tmp_path, capsys):
+    out = tmp_path / "tiny"
+    assert run(capsys, "simulate", "--scene", "duck", "--lamps", "0,5,11,20", "--out", str(out), "--rows", "2",
+               "--cols", "3", "--spp", "1", "--bounces", "1")[0] == 0
+    code, _, err = run(capsys, "estimate", str(out), "--methods", "local,radiosity,photon")
+    assert code == 0, err
+    assert Session.open(out).results_methods() == ["local", "photon", "radiosity"]
+
+
+def test_estimate_refuses_a_results_folder_that_is_a_symlink(small_session, tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "report.json").write_text("precious")
+    (small_session / "results").mkdir()
+    (small_session / "results" / "local").symlink_to(elsewhere)
+    code, _, err = run(capsys, "estimate", str(small_session), "--methods", "local")
+    assert code == 2
+    assert err.count("\n") == 1 and "results/local is a symbolic link" in err
+    assert [p.name for p in elsewhere.iterdir()] == ["report.json"]
+    assert (elsewhere / "report.json").read_text() == "precious"

@@ -149,3 +149,16 @@ def test_method_iii_runs_with_a_live_curve_and_renders_a_rig_lamp_with_interrefl
     qtbot.mouseClick(rv.inter_button, Qt.MouseButton.LeftButton)
     qtbot.waitUntil(lambda: "interreflected" in rv.info.text(), timeout=60000)
     assert "forward model" in rv.info.text()
+
+
+@pytest.mark.parametrize("view", ["estimate", "results"])
+def test_a_session_with_nothing_estimable_shows_its_views_without_a_crash(tmp_path, view, qapp):
+    from app.methods.pipeline import estimate_session, load_estimation_config
+    from app.quality.stress import damage_captures, render_session, saturate_all, sphere
+
+    session = render_session(tmp_path / "saturated", sphere(), [5, 29], rows=16, cols=16)
+    damage_captures(session, saturate_all)
+    estimate_session(session, ["local", "photon"], load_estimation_config())
+    out = tmp_path / f"{view}.png"
+    assert main(["gui", str(session.path), "--screenshot", str(out), "--view", view]) == 0
+    assert QImage(str(out)).width() >= 1200
