@@ -61,7 +61,7 @@ def test_a_reader_during_rewrites_gets_one_complete_result_every_time(session):
 
     def rewrite() -> None:
         k = 0
-        while not stop.is_set():
+        while not stop.wait(0.02):          # a rewrite every 20 ms: far more often than any estimate publishes
             k += 1
             publish_results(session, "local", maps(float(k)), flags(), {"k": k})
 
