@@ -14,6 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
 
+from app.image_size import check_fits, check_sides
 from estimation.core.config_table import ConfigError, EstimationConfigError, RigConfigError, check_tables
 from estimation.core.rig import RIG_TABLES, RigConfig, rig_from_dict
 
@@ -94,7 +95,9 @@ def load_config(path: str | Path, kind: str, build: Callable[[dict[str, Any]], T
 
 
 def rig_for(path: str | Path | None, n_rows: int | None = None, n_cols: int | None = None) -> RigConfig:
-    """The rig from a TOML file (default configs/rig.toml, else the RIG.md defaults), at an optional size."""
+    """The rig from a TOML file (default configs/rig.toml, else the RIG.md defaults), at an optional size (None =
+    the rig's; 0 is an error), refused (ImageSizeError) when this machine's memory cannot hold an image of it."""
+    check_sides(n_rows, n_cols)
     default = configs_dir() / "rig.toml"
     if path is not None:
         rig = load_config(path, RIG, rig_from_dict)
@@ -102,7 +105,7 @@ def rig_for(path: str | Path | None, n_rows: int | None = None, n_cols: int | No
         rig = load_config(default, RIG, rig_from_dict)
     else:
         rig = RigConfig()
-    return rig.with_size(n_rows, n_cols)
+    return check_fits(rig.with_size(n_rows, n_cols))
 
 
 def _a(kind: str) -> str:

@@ -21,6 +21,7 @@ from app.acquisition.run import AcquisitionResult, acquire
 from app.acquisition.simulate import SimOptions
 from app.acquisition.turntable import SimTurntable
 from app.configs import configs_dir, rig_for
+from app.image_size import check_sides
 from app.session.atomic import is_temp_file
 from app.session.store import MANIFEST, TRUTH, Session, SessionError
 from estimation.core.rig import RigConfig
@@ -70,6 +71,7 @@ class ScanSetup:
 
 def prepare(request: ScanRequest) -> ScanSetup:
     """Check the request against the lab config and (on --resume) the recorded session; no side effects."""
+    check_request(request)
     out = Path(request.out)
     if request.resume and (out / MANIFEST).is_file():
         return _prepare_resume(request, Session.open(out, require_range=False))
@@ -82,6 +84,12 @@ def prepare(request: ScanRequest) -> ScanSetup:
     return _prepare_new(request, clear_debris=request.resume and debris)
 
 
+def check_request(request: ScanRequest) -> None:
+    """The numbers of a request, before anything else: sizes, spp >= 1, bounces >= 0, seed >= 0 (0 is a value)."""
+    check_sides(request.rows, request.cols)
+    sim_options(request.spp, request.bounces, request.noise, request.seed)
+
+
 def _only_debris(out: Path) -> bool:
     """True when `out` holds nothing but temp files of an interrupted first write."""
     entries = list(out.iterdir()) if out.is_dir() else []
@@ -91,7 +99,8 @@ def _only_debris(out: Path) -> bool:
 def sim_options(spp: int | None, bounces: int | None, noise: str | None, seed: int | None) -> SimOptions:
     """Render options of the simulated digitizer, the defaults filling what was not given."""
     given = {"spp": spp, "bounces": bounces, "noise": noise}
-    return SimOptions(seed=seed or 0, **{k: v if given[k] is None else given[k] for k, v in RENDER_DEFAULTS.items()})
+    return SimOptions(seed=0 if seed is None else seed,
+                      **{k: v if given[k] is None else given[k] for k, v in RENDER_DEFAULTS.items()})
 
 
 def _prepare_new(request: ScanRequest, clear_debris: bool) -> ScanSetup:
@@ -134,10 +143,19 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
     if lab.simulated:
         if session.scene is None:
             raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
-        options = SimOptions(seed=session.seed or 0, **{k: render.get(k, v) for k, v in RENDER_DEFAULTS.items()})
+        options = _recorded_options(session, render)
     planner_path = request.planner_config or acq.get("planner_config")
     return ScanSetup(session.path, lab, session.rig, session.scene, session.object_name, options,
                      tuple(session.held_out), load_planner_config(planner_path), session, planner_path=planner_path)
+
+
+def _recorded_options(session: Session, render: dict) -> SimOptions:
+    """The render options a session recorded (refscan scan's defaults where it recorded none)."""
+    try:
+        return SimOptions(seed=session.seed or 0, **{k: render.get(k, v) for k, v in RENDER_DEFAULTS.items()})
+    except (TypeError, ValueError) as exc:
+        raise SessionError(f"session {session.path}: its recorded [render]/seed cannot be rendered ({exc}); "
+                           "it cannot be resumed: start a new session with refscan scan --out ANOTHER_DIR") from None
 
 
 def _check_held_out(lamps: tuple[int, ...], rig: RigConfig) -> tuple[int, ...]:

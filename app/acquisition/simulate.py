@@ -25,8 +25,22 @@ class SimOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        """Every option checked by the name of its command-line flag; 0 is a value, never "the default"."""
+        _check_int("--spp", self.spp, 1, "indirect paths per pixel")
+        _check_int("--bounces", self.bounces, 0, "reflections after the first; 0 = direct only")
+        _check_int("--seed", self.seed, 0, "the random seed of renders and sensor noise")
         if self.noise not in ("none", "default"):
-            raise ValueError(f"noise must be 'none' or 'default', not {self.noise!r}")
+            raise ValueError(f"--noise must be 'none' or 'default', not {self.noise!r}")
+
+
+# The largest seed a session records: session.toml stores it as a TOML (64-bit signed) integer.
+MAX_SEED = 2**63 - 1
+
+
+def _check_int(flag: str, value: object, minimum: int, meaning: str) -> None:
+    """An integer option in minimum..MAX_SEED, or a one-line ValueError naming the flag."""
+    if not isinstance(value, int) or isinstance(value, bool) or not minimum <= value <= MAX_SEED:
+        raise ValueError(f"{flag} {value!r} is invalid; expected an integer >= {minimum} ({meaning})")
 
 
 def capture_seeds(seed: int, lamp: int) -> tuple[int, int]:

@@ -17,13 +17,19 @@ from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
 from app.configs import rig_for
+from app.image_size import check_fits, check_side
 from app.methods.method_report import MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
 from app.quality import bench, bench_acquire, sweep
 from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
+from estimation.core.rig import MIN_COLS, MIN_ROWS
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
 from sim.scenes import SCENE_NAMES
+
+# --rows/--cols help of simulate and plan (app.cli.scan words its own for scan and sim-lab).
+SIZE_HELP = ("image {side}, >= {minimum} and within the machine's memory (docs/acquisition.md, Image size); "
+             "default: the rig's")
 
 
 class UsageError(ValueError):
@@ -32,12 +38,12 @@ class UsageError(ValueError):
 
 def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", help="rig TOML (default configs/rig.toml)")
-    p.add_argument("--rows", type=int, help="image rows (default: the rig's)")
-    p.add_argument("--cols", type=int, help="image columns (default: the rig's)")
-    p.add_argument("--spp", type=int, default=16, help="indirect paths per pixel (default 16)")
-    p.add_argument("--bounces", type=int, default=3, help="reflections after the first; 0 = direct only")
+    p.add_argument("--rows", type=int, help=SIZE_HELP.format(side="rows", minimum=MIN_ROWS))
+    p.add_argument("--cols", type=int, help=SIZE_HELP.format(side="columns", minimum=MIN_COLS))
+    p.add_argument("--spp", type=int, default=16, help="indirect paths per pixel, >= 1 (default 16)")
+    p.add_argument("--bounces", type=int, default=3, help="reflections after the first, >= 0; 0 = direct only")
     p.add_argument("--noise", choices=("none", "default"), default="default", help="sensor noise model")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of renders and sensor noise, >= 0 (default 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,8 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session", nargs="?", help="session directory: plans from its range.exr, writes session.toml")
     p.add_argument("--scene", help=f"plan a built-in scene (simulates its range scan): {', '.join(SCENE_NAMES)}")
     p.add_argument("--rig", help="rig TOML for --scene (default configs/rig.toml)")
-    p.add_argument("--rows", type=int, help="image rows for --scene (default: the rig's)")
-    p.add_argument("--cols", type=int, help="image columns for --scene (default: the rig's)")
+    p.add_argument("--rows", type=int, help="for --scene: " + SIZE_HELP.format(side="rows", minimum=MIN_ROWS))
+    p.add_argument("--cols", type=int, help="for --scene: " + SIZE_HELP.format(side="columns", minimum=MIN_COLS))
     p.add_argument("--config", help="estimation TOML (default configs/estimation.toml, section [planner])")
     p.add_argument("--planner", choices=PLANNERS, help="default: the config's planner.method")
     p.add_argument("--classify", choices=CLASSIFICATIONS, help="default: the config's planner.classify")
@@ -96,8 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--acquire", action="store_true",
                    help="acquisition over the simulated lab: a 12-lamp session at 128x128, overhead per lamp")
     p.add_argument("--scene", default="duck", help="scene of the --estimate session (default duck)")
-    p.add_argument("--size", type=int, default=256, help="rows and columns of the --estimate session")
-    p.add_argument("--repeat", type=int, default=3, help="runs per figure; medians are reported")
+    p.add_argument("--size", type=int, default=256, help="rows and columns of the --estimate session (>= 3, within "
+                   "the machine's memory: docs/acquisition.md, Image size)")
+    p.add_argument("--repeat", type=int, default=3, help="runs per figure (>= 1); medians are reported")
     p.add_argument("--rays", default="", help="with --estimate: also run method II at these rays per patch "
                    "(e.g. 16,64,256): error against run time")
     p.add_argument("--photons", default="", help="with --estimate: also run method III at these photon counts "
@@ -264,8 +271,17 @@ def parse_photon_settings(text: str) -> tuple[tuple[int, int | None], ...]:
     return tuple(out)
 
 
+def check_bench_numbers(size: int, repeat: int) -> None:
+    """bench's --size (a square image this machine can hold) and --repeat (>= 1), before anything runs."""
+    check_side(size, "--size", MIN_COLS)
+    check_fits(rig_for(None).with_size(size, size))
+    if repeat < 1:
+        raise UsageError(f"--repeat {repeat} is invalid; expected an integer >= 1 (runs per figure)")
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
+    check_bench_numbers(a.size, a.repeat)
     every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
     result: dict = {"machine": bench.machine()}
     parts = [

@@ -14,6 +14,7 @@ from app.acquisition.run import AcquisitionError
 from app.acquisition.turntable import SimTurntable
 from app.cli.progress import ProgressBar
 from app.configs import configs_dir, rig_for
+from estimation.core.rig import MIN_COLS, MIN_ROWS
 from sim.scenes import SCENE_NAMES
 
 EXIT_DEVICE = 1
@@ -53,11 +54,13 @@ def _add_render_args(p: argparse.ArgumentParser) -> None:
     """What the simulated digitizer renders (simulated labs only)."""
     p.add_argument("--scene", help=f"simulated lab: what is on the turntable (default duck): {', '.join(SCENE_NAMES)}")
     p.add_argument("--rig", help="rig TOML (default configs/rig.toml)")
-    p.add_argument("--rows", type=int, help="image rows (default: the rig's)")
-    p.add_argument("--cols", type=int, help="image columns (default: the rig's)")
-    p.add_argument("--seed", type=int, help="simulated lab: random seed of renders and sensor noise (default 0)")
-    p.add_argument("--spp", type=int, help="simulated lab: indirect paths per pixel (default 16)")
-    p.add_argument("--bounces", type=int, help="simulated lab: reflections after the first (default 3)")
+    p.add_argument("--rows", type=int, help=f"image rows, >= {MIN_ROWS} and within the machine's memory "
+                   "(docs/acquisition.md, Image size; default: the rig's)")
+    p.add_argument("--cols", type=int, help=f"image columns, >= {MIN_COLS} and within the machine's memory "
+                   "(default: the rig's)")
+    p.add_argument("--seed", type=int, help="simulated lab: random seed of renders and sensor noise, >= 0 (default 0)")
+    p.add_argument("--spp", type=int, help="simulated lab: indirect paths per pixel, >= 1 (default 16)")
+    p.add_argument("--bounces", type=int, help="simulated lab: reflections after the first, >= 0 (default 3)")
     p.add_argument("--noise", choices=("none", "default"), help="simulated lab: sensor noise model (default default)")
 
 

@@ -13,6 +13,10 @@ import numpy as np
 from estimation.core.config_table import ConfigError as ConfigError  # the base of every config error family
 from estimation.core.config_table import RigConfigError, check_tables, config_from_table, table_fields
 
+# The smallest image the geometry works on: two rows make one quad row of the grid mesh, three columns the
+# smallest closed ring around the axis.
+MIN_ROWS, MIN_COLS = 2, 3
+
 
 @dataclass(frozen=True)
 class SensorConfig:
@@ -48,8 +52,10 @@ class RigConfig:
     sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
-        _check(self.n_rows >= 2, "scan.n_rows", self.n_rows, "an integer >= 2")
-        _check(self.n_cols >= 3, "scan.n_cols", self.n_cols, "an integer >= 3")
+        _check(_is_int(self.n_rows) and self.n_rows >= MIN_ROWS, "scan.n_rows", self.n_rows,
+               f"an integer >= {MIN_ROWS}")
+        _check(_is_int(self.n_cols) and self.n_cols >= MIN_COLS, "scan.n_cols", self.n_cols,
+               f"an integer >= {MIN_COLS}")
         _check(self.z_max > self.z_min, "scan.z_max", self.z_max, "greater than scan.z_min")
         _check(self.object_radius > 0, "scan.object_radius", self.object_radius, "positive")
         _check(self.r_lamp > self.object_radius, "lamps.r_lamp", self.r_lamp, "outside scan.object_radius")
@@ -94,8 +100,10 @@ class RigConfig:
         return math.radians(self.theta_th2_deg)
 
     def with_size(self, n_rows: int | None = None, n_cols: int | None = None) -> RigConfig:
-        """The same rig scanning at another resolution."""
-        return dataclasses.replace(self, n_rows=n_rows or self.n_rows, n_cols=n_cols or self.n_cols)
+        """The same rig scanning at another resolution; None keeps a side, any other value is checked (0 is an
+        error, not the default)."""
+        return dataclasses.replace(self, n_rows=self.n_rows if n_rows is None else n_rows,
+                                   n_cols=self.n_cols if n_cols is None else n_cols)
 
     def to_toml_dict(self) -> dict:
         """The rig as the nested tables of configs/rig.toml (round-trips through load)."""
@@ -120,6 +128,11 @@ _SECTIONS = {
 
 
 RIG_TABLES = (*dict.fromkeys(_SECTIONS.values()), "sensor")
+
+
+def _is_int(value: object) -> bool:
+    """True for an integer that is not a bool (numpy integers included)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def _check(ok: bool, key: str, value: object, expected: str) -> None:

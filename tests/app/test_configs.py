@@ -22,6 +22,7 @@ from app.configs import (
     read_config,
     rig_for,
 )
+from app.image_size import ImageSizeError
 from app.methods.pipeline import (
     EstimationConfig,
     estimation_config_data,
@@ -225,3 +226,14 @@ def test_cli_gui_with_a_misspelt_lab_table_is_one_stderr_line_and_exit_2(tmp_pat
     code = main(["gui", "--lab", str(path)])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "unknown table [lampbank]" in err
+
+
+@pytest.mark.parametrize("rows,cols,flag", [(0, 64, "--rows 0"), (64, 0, "--cols 0"), (-1, 64, "--rows -1")])
+def test_rig_for_refuses_a_zero_or_negative_size_naming_the_flag(rows, cols, flag):
+    with pytest.raises(ImageSizeError, match=flag):
+        rig_for(None, rows, cols)
+
+
+def test_rig_for_refuses_a_size_beyond_the_machines_memory():
+    with pytest.raises(ImageSizeError, match="needs about"):
+        rig_for(None, 100_000, 100_000)

@@ -94,3 +94,40 @@ def test_help_lists_every_command(capsys):
     out = capsys.readouterr().out
     for cmd in ("simulate", "info", "estimate", "plan", "demo", "bench"):
         assert cmd in out
+
+
+SIM = ["--scene", "sphere", "--rows", "16", "--cols", "16", "--bounces", "0"]
+
+
+@pytest.mark.parametrize("bad,named", [
+    (["--spp", "0"], "--spp 0"), (["--bounces", "-1"], "--bounces -1"), (["--seed", "-1"], "--seed -1"),
+    (["--rows", "0"], "--rows 0"), (["--cols", "0"], "--cols 0"), (["--rows", "-3"], "--rows -3"),
+    (["--rows", "100000", "--cols", "100000"], "100000x100000"),
+])
+def test_simulate_with_a_bad_number_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, bad, named):
+    code, _, err = run(capsys, "simulate", "--lamps", "5", "--out", str(tmp_path / "x"), *SIM, *bad)
+    assert code == 2 and err.count("\n") == 1 and named in err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("bad,named", [(["--rows", "0", "--cols", "64"], "--rows 0"),
+                                       (["--rows", "64", "--cols", "0"], "--cols 0"),
+                                       (["--rows", "100000"], "100000x")])
+def test_plan_of_a_scene_with_a_bad_size_is_one_line_exit_2(capsys, bad, named):
+    code, out, err = run(capsys, "plan", "--scene", "duck", *bad)
+    assert code == 2 and err.count("\n") == 1 and named in err and out == ""
+
+
+@pytest.mark.parametrize("bad,named", [(["--spp", "0"], "--spp 0"), (["--bounces", "-1"], "--bounces -1"),
+                                       (["--seed", "-1"], "--seed -1"), (["--rows", "0"], "--rows 0")])
+def test_sim_lab_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
+    code, out, err = run(capsys, "sim-lab", "--scene", "sphere", *bad)
+    assert code == 2 and err.count("\n") == 1 and named in err and out == ""
+
+
+@pytest.mark.parametrize("bad,named", [(["--estimate", "--size", "0"], "--size 0"),
+                                       (["--estimate", "--size", "100000"], "100000x100000"),
+                                       (["--sim", "--repeat", "0"], "--repeat 0")])
+def test_bench_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
+    code, out, err = run(capsys, "bench", *bad)
+    assert code == 2 and err.count("\n") == 1 and named in err and out == ""

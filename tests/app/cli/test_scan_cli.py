@@ -205,3 +205,16 @@ def test_sim_lab_serves_a_scan_from_another_process_until_ctrl_c(lab_toml: Path,
     finally:
         proc.kill()
         proc.wait()
+
+
+@pytest.mark.parametrize("bad,named", [
+    (["--spp", "0"], "--spp 0"), (["--bounces", "-1"], "--bounces -1"), (["--seed", "-1"], "--seed -1"),
+    (["--rows", "0", "--cols", "0"], "--rows 0"), (["--cols", "0"], "--cols 0"),
+    (["--rows", "100000", "--cols", "100000"], "100000x100000"),
+])
+def test_scan_with_a_bad_number_is_one_line_exit_2_and_records_nothing(lab_toml: Path, tmp_path: Path, capsys,
+                                                                       bad: list[str], named: str) -> None:
+    code = main(["scan", "--lab", str(lab_toml), "--out", str(tmp_path / "s"), "--scene", "vase", *bad])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and named in err
+    assert not (tmp_path / "s").exists()

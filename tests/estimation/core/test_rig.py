@@ -79,3 +79,13 @@ def test_malformed_toml_is_a_config_error(tmp_path):
     path.write_text("[scan\nn_rows = 3")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_rig(path)
+
+
+def test_with_size_none_keeps_the_rig_size():
+    assert RigConfig().with_size(None, 64) == RigConfig(n_cols=64)
+
+
+@pytest.mark.parametrize("rows,cols,named", [(0, 64, "scan.n_rows"), (64, 0, "scan.n_cols"), (-4, 64, "scan.n_rows")])
+def test_with_size_zero_or_negative_is_an_error_not_the_default(rows, cols, named):
+    with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
+        RigConfig().with_size(rows, cols)
