@@ -8,10 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.session.store import Session
+from app.image_size import ImageSizeError, check_fits
+from app.session.atomic import atomic_dir
+from app.session.store import Session, SessionError
 from estimation.core.rig import RigConfig
 from sim.render import Renderer, RenderSettings
-from sim.scenes import get_scene
+from sim.scenes import Scene, get_scene
 from sim.sensor import expose
 
 
@@ -74,9 +76,29 @@ def parse_lamps(text: str, n_lamps: int) -> list[int]:
 def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig: RigConfig,
                      options: SimOptions, held_out: Sequence[int] = (),
                      progress: Callable[[int, int, int], None] | None = None) -> Session:
-    """Render range, truth and one capture per lamp of a built-in scene into a new session at `out`."""
+    """Render range, truth and one capture per lamp of a built-in scene into a new session at `out`.
+
+    The session is built in a hidden temp directory beside `out` and renamed to `out` when complete, so a failure
+    (MemoryError included, raised as ImageSizeError) or an interrupt leaves `out` as it was, never half made.
+    """
+    out = Path(out)
     scene = get_scene(scene_name)
-    session = Session.create(out, rig, scene_name, scene=scene_name, seed=options.seed)
+    check_fits(rig)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SessionError(f"session {out}: a non-empty directory (or a file) already exists; choose another --out")
+    try:
+        with atomic_dir(out) as tmp:
+            _render_session(tmp, scene, rig, options, lamps, held_out, progress)
+    except MemoryError:
+        raise ImageSizeError(f"simulating {rig.n_rows}x{rig.n_cols} ran out of memory; nothing was written to {out}:"
+                             " choose a smaller --rows/--cols") from None
+    return Session.open(out)
+
+
+def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOptions, lamps: Sequence[int],
+                    held_out: Sequence[int], progress: Callable[[int, int, int], None] | None) -> None:
+    """The whole simulated session written into the (new, empty) directory `path`."""
+    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed)
     renderer = Renderer(scene, rig)
     session.write_range(renderer.range_image().astype(np.float32))
     session.write_truth(*renderer.truth())
@@ -90,4 +112,3 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
         session.log("capture", lamp=lamp)
         if progress:
             progress(k + 1, len(todo), lamp)
-    return session
