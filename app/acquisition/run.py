@@ -234,6 +234,7 @@ class _Run:
         pending = self.session.pending_lamps()
         asked = wanted if lamps is None else lamps
         todo = [p for p in asked if p in pending]
+        self.session.set_aside_damaged(todo)
         self.result.reused = [p for p in asked if p not in todo]
         self.n, self.k = len(wanted), len(wanted) - len(pending)
         if self.result.reused:

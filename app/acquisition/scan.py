@@ -73,15 +73,60 @@ def prepare(request: ScanRequest) -> ScanSetup:
     """Check the request against the lab config and (on --resume) the recorded session; no side effects."""
     check_request(request)
     out = Path(request.out)
-    if request.resume and (out / MANIFEST).is_file():
-        return _prepare_resume(request, Session.open(out, require_range=False))
+    if request.resume:
+        if not (out / MANIFEST).is_file():
+            raise SessionError(nothing_to_resume(out))
+        return _prepare_resume(request, Session.open(out, require_range=False, damaged_ok=True))
+    return _prepare_new(request, clear_debris=_check_new_out(out))
+
+
+def _check_new_out(out: Path) -> bool:
+    """A new session's directory is absent, empty, or holds only leftovers of an interrupted first write (True:
+    they are moved aside when the session is created)."""
     debris = _only_debris(out)
-    if not request.resume and out.is_dir() and any(out.iterdir()):
-        raise SessionError(f"session {out}: a non-empty directory already exists; finish it with "
-                           f"`refscan scan --resume {out}` or choose another --out")
-    if request.resume and out.is_dir() and any(out.iterdir()) and not debris:
-        raise SessionError(f"session {out}: {MANIFEST} is missing; this is not a session to resume")
-    return _prepare_new(request, clear_debris=request.resume and debris)
+    if out.exists() and not out.is_dir():
+        raise SessionError(f"session {out}: exists and is not a directory; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not debris:
+        if (out / MANIFEST).is_file():
+            raise SessionError(f"session {out}: a non-empty directory already exists; finish it with "
+                               f"`refscan scan --resume {out}` or choose another --out")
+        raise SessionError(f"session {out}: a non-empty directory that is not a session already exists (no "
+                           f"{MANIFEST}; it holds: {_listing(out)}); choose another --out")
+    return debris
+
+
+def nothing_to_resume(out: Path) -> str:
+    """Why `--resume out` is refused when out has no session.toml: what the directory holds, and what to run."""
+    again = f"start the session with: refscan scan --out {out} and the options of the first run"
+    if not out.exists():
+        return f"session {out}: nothing to resume: the directory does not exist (nothing was recorded); {again}"
+    if not out.is_dir():
+        return f"session {out}: nothing to resume: it is a file, not a session directory"
+    if not any(out.iterdir()):
+        return f"session {out}: nothing to resume: the directory is empty (no {MANIFEST}); {again}"
+    if _only_debris(out):
+        return (f"session {out}: nothing to resume: no {MANIFEST}, only leftovers of an interrupted first write "
+                f"({_listing(out)}); {again} (the leftovers are moved aside, never deleted)")
+    return (f"session {out}: has no {MANIFEST}, so it cannot be resumed (it holds: {_listing(out)}); start a new "
+            "session with: refscan scan --out ANOTHER_DIR")
+
+
+def next_step(out: Path) -> str:
+    """The hint after a failed scan: resume what was recorded, or run again when nothing was (no session.toml)."""
+    if (Path(out) / MANIFEST).is_file():
+        return f"continue with: refscan scan --resume {out}"
+    return f"nothing was recorded in {out}; fix the cause and run the same refscan scan --out {out} again"
+
+
+# How many entries of a directory a message names before it says how many more there are (one readable line).
+LISTED_ENTRIES = 8
+
+
+def _listing(out: Path) -> str:
+    """The names in a directory, sorted, folders with a trailing '/', at most LISTED_ENTRIES of them."""
+    names = sorted(e.name + ("/" if e.is_dir() else "") for e in out.iterdir())
+    more = len(names) - LISTED_ENTRIES
+    return ", ".join(names[:LISTED_ENTRIES]) + (f", ... ({more} more)" if more > 0 else "")
 
 
 def check_request(request: ScanRequest) -> None:

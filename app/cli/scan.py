@@ -108,7 +108,7 @@ def cmd_scan(a: argparse.Namespace) -> int:
         session, result = scan.run(setup, ProgressView())
     except AcquisitionError as exc:
         print(f"refscan: scan failed: {exc}", file=sys.stderr)
-        print(f"refscan: all lamps are off; continue with: refscan scan --resume {setup.out}", file=sys.stderr)
+        print(f"refscan: all lamps are off; {scan.next_step(setup.out)}", file=sys.stderr)
         return EXIT_DEVICE
     print(scan.format_summary(session, result))
     return 0

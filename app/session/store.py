@@ -189,6 +189,7 @@ class Session:
         self._path = Path(path)
         self._data = data
         self._rig = rig
+        self._damaged: dict[int, str] = {}
 
     # ------------------------------------------------------------ construction
 
@@ -208,15 +209,20 @@ class Session:
         return session
 
     @classmethod
-    def open(cls, path: str | Path, *, require_range: bool = True, verify: bool = False) -> Session:
-        """Open and validate a session (manifest, rig, images, shapes); verify also checks capture sha256."""
+    def open(cls, path: str | Path, *, require_range: bool = True, verify: bool = False,
+             damaged_ok: bool = False) -> Session:
+        """Open and validate a session (manifest, rig, images, shapes); verify also checks capture sha256.
+
+        damaged_ok (resume): a listed capture that is missing, altered (sha256) or unreadable is not an error but
+        "not done" (damaged_captures(), pending_lamps()), to be captured again after set_aside_damaged().
+        """
         path = Path(path)
         if not path.is_dir():
             raise SessionError(f"session {path}: no such directory")
         data = _read_manifest(path)
         rig = _validate_manifest(path, data)
         session = cls(path, data, rig)
-        session._validate_files(require_range, verify)
+        session._validate_files(require_range, verify, damaged_ok)
         return session
 
     # ------------------------------------------------------------ manifest properties
@@ -321,12 +327,41 @@ class Session:
         return dict(entry) if entry is not None else None
 
     def verify_capture(self, lamp: int) -> bool:
-        """True when the lamp is listed, its file exists and its bytes match the recorded sha256."""
+        """True when the lamp is listed, its file exists and its bytes match the recorded sha256 (and open found it
+        readable)."""
         entry = self._captures.get(capture_key(lamp))
-        if entry is None:
+        if entry is None or lamp in self._damaged:
             return False
         file = self._path / entry["file"]
         return file.is_file() and atomic.sha256_file(file) == entry["sha256"]
+
+    def damaged_captures(self) -> dict[int, str]:
+        """Listed captures that open(damaged_ok=True) found missing, altered or unreadable: lamp -> why."""
+        return dict(self._damaged)
+
+    def set_aside_damaged(self, lamps: list[int]) -> list[int]:
+        """Of `lamps`, the damaged captures set aside: each file renamed to lamp_XXX.exr.damaged-<UTC stamp> (never
+        deleted), its entry dropped from the manifest, one `capture_set_aside` log line; returns those lamps."""
+        done = [lamp for lamp in lamps if lamp in self._damaged]
+        for lamp in done:
+            aside = self._move_aside(capture_file(lamp), "damaged")
+            del self._data["captures"][capture_key(lamp)]
+            self._save()
+            self.log("capture_set_aside", lamp=lamp, file=capture_file(lamp), reason=self._damaged.pop(lamp),
+                     aside=aside)
+        return done
+
+    def _move_aside(self, name: str, why: str) -> str | None:
+        """Rename a session file to <name>.<why>-<UTC stamp> (never deleting it); the new name, None if absent."""
+        file = self._path / name
+        if not file.is_file():
+            return None
+        aside = _aside_name(file, why)
+        try:
+            os.rename(file, aside)
+        except OSError as e:
+            raise self._err(f"{name}: cannot move it aside to {aside.name} ({_one_line(e)})") from None
+        return str(aside.relative_to(self._path))
 
     def pending_lamps(self) -> list[int]:
         """Planned and held-out lamps whose capture is not done (resume order: plan, then held-out)."""
@@ -549,12 +584,31 @@ class Session:
             raise self._err(f"{name} is NaN everywhere")
         return ch
 
-    def _validate_files(self, require_range: bool, verify: bool) -> None:
+    def _capture_damage(self, lamp: int) -> str | None:
+        """Why a listed capture is not done (missing, altered, unreadable), or None; the sha256 is checked before
+        the file is decoded, so an altered file is never read."""
+        name = capture_file(lamp)
+        if not (self._path / name).is_file():
+            return f"{name} is missing"
+        if not self.verify_capture(lamp):
+            return f"{name} does not match its sha256 in {MANIFEST} (altered or incomplete)"
+        try:
+            self._read_image(name, RGB)
+        except SessionError as e:
+            return str(e).removeprefix(f"session {self._path}: ")
+        return None
+
+    def _validate_files(self, require_range: bool, verify: bool, damaged_ok: bool) -> None:
         """Check range, every listed capture and truth against the rig (open's file checks)."""
         if require_range or (self._path / RANGE).exists():
             self._read_image(RANGE, ("r",))
         for lamp in self.captured_lamps():
             name = capture_file(lamp)
+            if damaged_ok:
+                damage = self._capture_damage(lamp)
+                if damage is not None:
+                    self._damaged[lamp] = damage
+                continue
             if not (self._path / name).is_file():
                 raise self._err(f"capture {name} is missing")
             self._read_image(name, RGB)
@@ -609,6 +663,17 @@ def _check_extra(path: Path, extra: dict | None) -> dict:
     return copy.deepcopy(extra)
 
 
+def _aside_name(path: Path, why: str) -> Path:
+    """A free sibling name to move `path` aside to: <name>.<why>-<UTC stamp>[-n]."""
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    aside = path.with_name(f"{path.name}.{why}-{stamp}")
+    n = 1
+    while aside.exists():
+        n += 1
+        aside = path.with_name(f"{path.name}.{why}-{stamp}-{n}")
+    return aside
+
+
 def _make_room(path: Path, overwrite: bool) -> Path | None:
     """Ensure `path` is an empty directory; with overwrite a non-empty one is renamed aside (returned)."""
     if path.exists() and not path.is_dir():
@@ -618,12 +683,7 @@ def _make_room(path: Path, overwrite: bool) -> Path | None:
         if not overwrite:
             raise SessionError(f"session {path}: a non-empty directory already exists; resume it with "
                                "Session.open, choose another path, or pass overwrite=True to move it aside")
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        replaced = path.with_name(f"{path.name}.replaced-{stamp}")
-        n = 1
-        while replaced.exists():
-            n += 1
-            replaced = path.with_name(f"{path.name}.replaced-{stamp}-{n}")
+        replaced = _aside_name(path, "replaced")
         try:
             os.rename(path, replaced)
         except OSError as e:

@@ -218,3 +218,103 @@ def test_scan_with_a_bad_number_is_one_line_exit_2_and_records_nothing(lab_toml:
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and named in err
     assert not (tmp_path / "s").exists()
+
+
+# ------------------------------------------------------------------ resume without a session, damaged captures
+
+
+def test_resume_of_a_directory_that_does_not_exist_is_refused_and_creates_nothing(tmp_path: Path, capsys) -> None:
+    code = main(["scan", "--resume", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "nothing to resume: the directory does not exist" in err
+    assert f"refscan scan --out {tmp_path / 's'}" in err and not (tmp_path / "s").exists()
+
+
+def test_resume_of_an_empty_directory_is_refused_saying_it_is_empty(tmp_path: Path, capsys) -> None:
+    (tmp_path / "s").mkdir()
+    code = main(["scan", "--resume", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "the directory is empty (no session.toml)" in err
+    assert list((tmp_path / "s").iterdir()) == []
+
+
+def test_resume_without_session_toml_is_refused_listing_what_the_directory_holds(reference: Path, tmp_path: Path,
+                                                                                 capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    (copy / "session.toml").unlink()
+    before = snapshot(copy)
+    code = main(["scan", "--resume", str(copy)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "has no session.toml, so it cannot be resumed (it holds: captures/, log.jsonl, range.exr, truth.exr)" in err
+    assert snapshot(copy) == before
+
+
+def test_resume_of_leftovers_of_a_first_write_is_refused_naming_them(tmp_path: Path, capsys) -> None:
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / ".session.tmp-0123abcd.toml").write_text("[session")
+    code = main(["scan", "--resume", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "only leftovers of an interrupted first write" in err
+    assert ".session.tmp-0123abcd.toml" in err and (tmp_path / "s" / ".session.tmp-0123abcd.toml").is_file()
+
+
+def test_new_scan_over_leftovers_of_a_first_write_moves_them_aside(lab_toml: Path, tmp_path: Path) -> None:
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / ".session.tmp-0123abcd.toml").write_text("[session")
+    run_to_end("scan", "--lab", lab_toml, "--out", tmp_path / "s", "--scene", "sphere", "--rows", 16, "--cols", 16,
+               "--spp", 1, "--bounces", 0)
+    (aside,) = tmp_path.glob("s.replaced-*")
+    assert (aside / ".session.tmp-0123abcd.toml").read_text() == "[session"
+    assert Session.open(tmp_path / "s", verify=True).pending_lamps() == []
+
+
+def test_scan_failing_before_the_session_exists_says_nothing_was_recorded_not_resume(tmp_path: Path,
+                                                                                     capsys) -> None:
+    lab = tmp_path / "lab.toml"
+    lab.write_text((CONFIGS / "lab-example.toml").read_text().replace('"/dev/ttyUSB0"', f'"{tmp_path / "tty9"}"', 1))
+    code = main(["scan", "--lab", str(lab), "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 1 and "nothing was recorded in" in err and "--resume" not in err
+    assert not (tmp_path / "s").exists()
+
+
+def damage(file: Path, how: str) -> bytes:
+    """Damage a file as a bad disk or an interrupted copy would (one flipped byte, cut in half, emptied)."""
+    data = bytearray(file.read_bytes())
+    if how == "flipped":
+        data[len(data) // 2] ^= 0xFF
+    elif how == "truncated":
+        data = data[: len(data) // 2]
+    else:
+        data = bytearray()
+    file.write_bytes(bytes(data))
+    return bytes(data)
+
+
+@pytest.mark.parametrize("how", ["flipped", "truncated", "empty"])
+def test_resume_captures_a_damaged_capture_again_and_keeps_the_damaged_file_aside(
+        reference: Path, tmp_path: Path, how: str) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    lamp = Session.open(copy).plan[1]
+    damaged = damage(copy / "captures" / f"lamp_{lamp:03d}.exr", how)
+    n_lines = len(events(copy / "log.jsonl"))
+    run_to_end("scan", "--resume", copy)
+    assert digests(copy) == digests(reference)
+    (aside,) = (copy / "captures").glob(f"lamp_{lamp:03d}.exr.damaged-*")
+    assert aside.read_bytes() == damaged
+    log = events(copy / "log.jsonl")[n_lines:]
+    assert [(r["lamp"], r["aside"]) for r in log if r["event"] == "capture_set_aside"] == [
+        (lamp, f"captures/{aside.name}")]
+    assert [r["lamp"] for r in log if r["event"] == "capture_stored"] == [lamp]
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty"])
+def test_estimate_of_a_session_with_a_damaged_capture_is_one_line_naming_it(reference: Path, tmp_path: Path, capsys,
+                                                                            how: str) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    lamp = Session.open(copy).plan[0]
+    damage(copy / "captures" / f"lamp_{lamp:03d}.exr", how)
+    code = main(["estimate", str(copy)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and f"captures/lamp_{lamp:03d}.exr: not a readable OpenEXR file" in err

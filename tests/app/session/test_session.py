@@ -189,6 +189,56 @@ def test_verify_capture_detects_a_modified_file(tmp_path, rig):
         Session.open(s.path, verify=True)
 
 
+def _with_damaged_capture(tmp_path, rig) -> tuple[Session, bytes]:
+    """A session planning 9, 4, 7 whose capture of lamp 4 was cut in half after it was recorded."""
+    s = _session(tmp_path, rig)
+    s.set_plan([9, 4, 7])
+    s.write_capture(9, _rgb(1))
+    s.write_capture(4, _rgb(2))
+    file = s.path / capture_file(4)
+    file.write_bytes(file.read_bytes()[:100])
+    return s, file.read_bytes()
+
+
+def test_open_refuses_an_unreadable_capture_unless_damaged_ok(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    with pytest.raises(SessionError, match=r"captures/lamp_004\.exr: not a readable OpenEXR file"):
+        Session.open(s.path)
+
+
+def test_open_damaged_ok_counts_an_altered_capture_as_not_done(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    t = Session.open(s.path, damaged_ok=True)
+    assert list(t.damaged_captures()) == [4] and "does not match its sha256" in t.damaged_captures()[4]
+    assert t.pending_lamps() == [4, 7]
+
+
+def test_open_damaged_ok_counts_a_listed_capture_whose_file_is_gone_as_not_done(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    (s.path / capture_file(9)).unlink()
+    t = Session.open(s.path, damaged_ok=True)
+    assert t.damaged_captures()[9] == "captures/lamp_009.exr is missing" and t.pending_lamps() == [9, 4, 7]
+
+
+def test_set_aside_damaged_renames_the_file_drops_the_entry_and_logs_it(tmp_path, rig):
+    s, damaged = _with_damaged_capture(tmp_path, rig)
+    t = Session.open(s.path, damaged_ok=True)
+    assert t.set_aside_damaged([4, 7]) == [4]
+    (aside,) = (s.path / "captures").glob("lamp_004.exr.damaged-*")
+    assert aside.read_bytes() == damaged and not (s.path / capture_file(4)).exists()
+    assert Session.open(s.path).captured_lamps() == [9] and t.damaged_captures() == {}
+    record = t.read_log()[-1]
+    assert (record["event"], record["lamp"], record["aside"]) == ("capture_set_aside", 4, f"captures/{aside.name}")
+
+
+def test_a_damaged_capture_set_aside_and_written_again_is_done(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    t = Session.open(s.path, damaged_ok=True)
+    t.set_aside_damaged([4])
+    t.write_capture(4, _rgb(2))
+    assert Session.open(s.path, verify=True).pending_lamps() == [7]
+
+
 def test_pending_lamps_skips_done_captures_in_plan_order(tmp_path, rig):
     s = _session(tmp_path, rig)
     s.set_plan([9, 4, 7])
