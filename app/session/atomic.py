@@ -9,6 +9,7 @@ import secrets
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 TEMP_MARKER = ".tmp-"
 
@@ -96,11 +97,33 @@ def write_text(path: str | Path, text: str) -> None:
 
 
 def append_line(path: str | Path, line: str) -> None:
-    """Append one line (newline added) and flush it to disk before returning."""
+    """Append one line (newline added) and flush it to disk before returning; a torn (unterminated) last line that
+    an interrupted append left is finished with a newline first, so the new line never glues onto it."""
+    head = "\n" if unterminated_tail(path) else ""
     with open(path, "a", encoding="utf-8") as f:
-        f.write(line.rstrip("\n") + "\n")
+        f.write(head + line.rstrip("\n") + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+def unterminated_tail(path: str | Path) -> bytes:
+    """The bytes after a file's last newline (b"" when it ends with one, is empty or does not exist)."""
+    try:
+        with open(path, "rb") as f:
+            end = f.seek(0, os.SEEK_END)
+            if end == 0 or _byte_at(f, end - 1) == b"\n":
+                return b""
+            f.seek(0)
+            data = f.read()
+    except FileNotFoundError:
+        return b""
+    return data[data.rfind(b"\n") + 1:]
+
+
+def _byte_at(f: BinaryIO, offset: int) -> bytes:
+    """The byte at `offset` of an open binary file."""
+    f.seek(offset)
+    return f.read(1)
 
 
 def sha256_file(path: str | Path) -> str:

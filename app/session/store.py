@@ -422,33 +422,48 @@ class Session:
     # ------------------------------------------------------------ log
 
     def log(self, event: str, **fields: object) -> None:
-        """Append {"t": now, "event": event, **fields} to log.jsonl and fsync it."""
+        """Append {"t": now, "event": event, **fields} to log.jsonl and fsync it; a torn last line (an interrupted
+        append) is finished first and reported by a log_torn_line record, so nothing glues onto it."""
         if not isinstance(event, str) or not event:
             raise self._err(f"{LOG}: event must be a non-empty string, got {event!r}")
         if "t" in fields:
             raise self._err(f"{LOG}: field name 't' is reserved for the time")
+        now = utc_now()
         try:
-            line = _json_dumps({"t": utc_now(), "event": event, **fields})
+            line = _json_dumps({"t": now, "event": event, **fields})
         except (TypeError, ValueError) as e:
             raise self._err(f"{LOG}: event {event} cannot be written ({e})") from None
-        atomic.append_line(self._path / LOG, line)
+        file = self._path / LOG
+        torn = atomic.unterminated_tail(file)
+        if torn and not _parses(torn):
+            atomic.append_line(file, _json_dumps(_torn_record(now, _count_lines(file), len(torn))))
+        atomic.append_line(file, line)
 
     def read_log(self) -> list[dict]:
-        """Every log record in order; a torn last line (interrupted append) is skipped."""
+        """Every log record in order. A torn line (an interrupted append: the unterminated last line, or a line
+        that the next append finished and followed by its log_torn_line record) is skipped and reported by a
+        log_torn_line record; any other unparseable line is an error naming it."""
         file = self._path / LOG
         if not file.exists():
             return []
-        lines = file.read_text(encoding="utf-8").splitlines()
-        records = []
-        for i, line in enumerate(lines):
+        *lines, tail = file.read_bytes().split(b"\n")
+        records: list = []
+        torn_at = None
+        for number, line in enumerate(lines, start=1):
             if not line.strip():
                 continue
-            try:
-                records.append(json.loads(line))
-            except ValueError:
-                if i == len(lines) - 1:
-                    break
-                raise self._err(f"{LOG} line {i + 1} is not valid JSON") from None
+            ok, record = _parse_line(line)
+            if torn_at is not None and not (ok and _reports_torn(record, torn_at)):
+                raise self._err(f"{LOG} line {torn_at} is not valid JSON")
+            torn_at = None if ok else number
+            if ok:
+                records.append(record)
+        if torn_at is not None:
+            raise self._err(f"{LOG} line {torn_at} is not valid JSON")
+        if tail.strip():
+            ok, record = _parse_line(tail)
+            stamp = datetime.fromtimestamp(file.stat().st_mtime, UTC).isoformat(timespec="milliseconds")
+            records.append(record if ok else _torn_record(stamp.replace("+00:00", "Z"), len(lines) + 1, len(tail)))
         return records
 
     # ------------------------------------------------------------ summary
@@ -616,6 +631,41 @@ class Session:
                 raise self._err(f"{name} does not match its sha256 in {MANIFEST} (modified or incomplete)")
         if (self._path / TRUTH).exists():
             self._read_image(TRUTH, PARAM_CHANNELS)
+
+
+# ---------------------------------------------------------------- log lines
+
+TORN_EVENT = "log_torn_line"
+
+
+def _torn_record(t: str, line: int, n_bytes: int) -> dict:
+    """The log record that reports a torn line (kept in the file as it was, skipped by read_log)."""
+    return {"t": t, "event": TORN_EVENT, "level": "warning", "line": line, "bytes": n_bytes,
+            "message": f"{LOG} line {line} was torn by an interrupted append ({n_bytes} bytes); it is skipped"}
+
+
+def _reports_torn(record: object, line: int) -> bool:
+    """True for the log_torn_line record of that line."""
+    return isinstance(record, dict) and record.get("event") == TORN_EVENT and record.get("line") == line
+
+
+def _parse_line(line: bytes) -> tuple[bool, object]:
+    """(True, the JSON value) of one log line, or (False, None) when it is not UTF-8 JSON."""
+    try:
+        return True, json.loads(line.decode("utf-8"))
+    except ValueError:
+        return False, None
+
+
+def _parses(line: bytes) -> bool:
+    """True when a log line is complete JSON."""
+    return _parse_line(line)[0]
+
+
+def _count_lines(file: Path) -> int:
+    """The number of lines of a file, an unterminated last one included."""
+    data = file.read_bytes()
+    return data.count(b"\n") + (1 if data and not data.endswith(b"\n") else 0)
 
 
 # ---------------------------------------------------------------- manifest validation

@@ -318,3 +318,14 @@ def test_estimate_of_a_session_with_a_damaged_capture_is_one_line_naming_it(refe
     code = main(["estimate", str(copy)])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and f"captures/lamp_{lamp:03d}.exr: not a readable OpenEXR file" in err
+
+
+def test_resume_after_a_torn_log_line_finishes_it_and_the_log_reads_whole(reference: Path, tmp_path: Path) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    with open(copy / "log.jsonl", "a") as f:
+        f.write('{"t": "2026-12-18T16:00:00.000Z", "event": "lamp_o')   # kill -9 in the middle of an append
+    n_lines = len((copy / "log.jsonl").read_text().splitlines())
+    run_to_end("scan", "--resume", copy)
+    records = Session.open(copy).read_log()
+    torn = [r for r in records if r["event"] == "log_torn_line"]
+    assert [r["line"] for r in torn] == [n_lines] and records[-1]["event"] == "acquisition_finished"

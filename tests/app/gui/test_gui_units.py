@@ -8,9 +8,12 @@ import pytest
 from app.acquisition.errors import AcquisitionError
 from app.gui.figures import iteration_series
 from app.gui.imaging import auto_exposure, tone_map
+from app.gui.loaders import log_text
 from app.gui.steps import next_step, session_steps
 from app.gui.views.capture_view import remaining_seconds
 from app.gui.workers import Aborted, readable
+from app.session.store import Session
+from estimation.core.rig import RigConfig
 
 
 def info(**kw):
@@ -54,3 +57,11 @@ def test_tone_mapping_is_clipped_srgb_and_nan_is_black():
     assert out.dtype == np.uint8 and out[0, 0, 2] == 0 and out[0, 1, 0] == 255
     assert out[0, 0, 1] == round(0.5 ** (1 / 2.2) * 255)
     assert auto_exposure(np.full((4, 4, 3), 2.0)) == pytest.approx(0.45)
+
+
+def test_a_torn_log_line_shows_in_the_session_log_as_a_warning(tmp_path):
+    s = Session.create(tmp_path / "s", RigConfig(n_rows=8, n_cols=6), "spot")
+    with open(s.path / "log.jsonl", "a") as f:
+        f.write('{"t": "2026-12-18T16:00:00.000Z", "ev')
+    text, fault = log_text(s.read_log()[-1])
+    assert fault and "log_torn_line" in text and "line 2 was torn" in text

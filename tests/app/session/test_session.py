@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import tomllib
 
@@ -283,12 +284,72 @@ def test_log_round_trip(tmp_path, rig):
     assert records[-1]["t"].endswith("Z")
 
 
-def test_read_log_skips_torn_last_line(tmp_path, rig):
+TORN = '{"t": "2025-01-01T00:00:00.000Z", "ev'
+
+
+def _torn(s: Session, fragment: str = TORN) -> None:
+    """Leave the log as a kill -9 in the middle of an append would: an unterminated fragment of a line."""
+    with open(s.path / "log.jsonl", "a") as f:
+        f.write(fragment)
+
+
+def test_read_log_skips_a_torn_last_line_and_reports_it(tmp_path, rig):
     s = _session(tmp_path, rig)
     s.log("a")
-    with open(s.path / "log.jsonl", "a") as f:
-        f.write('{"t": "2025-01-01T00:00:00.000Z", "ev')
+    _torn(s)
+    records = s.read_log()
+    assert [r["event"] for r in records] == ["session_created", "a", "log_torn_line"]
+    assert (records[-1]["line"], records[-1]["bytes"], records[-1]["level"]) == (3, len(TORN), "warning")
+
+
+def test_log_after_a_torn_line_finishes_it_instead_of_gluing_onto_it(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s)
+    s.log("b", lamp=3)
+    lines = (s.path / "log.jsonl").read_text().splitlines()
+    assert lines[1] == TORN and json.loads(lines[2])["event"] == "log_torn_line"
+    assert json.loads(lines[3])["event"] == "b"
+
+
+def test_read_log_after_a_finished_torn_line_skips_it_and_reads_on(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s)
+    s.log("b", lamp=3)
+    s.log("c")
+    records = s.read_log()
+    assert [r["event"] for r in records] == ["session_created", "log_torn_line", "b", "c"]
+    assert records[1]["line"] == 2 and records[2]["lamp"] == 3
+
+
+def test_read_log_of_a_line_torn_inside_a_utf8_character_reports_it(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    with open(s.path / "log.jsonl", "ab") as f:
+        f.write('{"t": "2025-01-01T00:00:00.000Z", "event": "x", "object": "caf\u00e9'.encode()[:-1])
+    assert s.read_log()[-1]["event"] == "log_torn_line"
+
+
+def test_an_unterminated_but_complete_last_line_is_read_and_finished_without_a_report(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s, '{"t": "2025-01-01T00:00:00.000Z", "event": "a"}')
     assert [r["event"] for r in s.read_log()] == ["session_created", "a"]
+    s.log("b")
+    assert [r["event"] for r in s.read_log()] == ["session_created", "a", "b"]
+
+
+def test_a_bad_line_in_the_middle_of_the_log_is_an_error_naming_it(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    with open(s.path / "log.jsonl", "a") as f:
+        f.write(TORN + '{"t": "2025-01-01T00:00:00.000Z", "event": "glued"}\n')
+    s.log("b")
+    with pytest.raises(SessionError, match=r"log\.jsonl line 2 is not valid JSON$"):
+        s.read_log()
+
+
+def test_a_bad_last_line_that_is_terminated_is_an_error_not_a_torn_line(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s, TORN + "\n")
+    with pytest.raises(SessionError, match=r"log\.jsonl line 2 is not valid JSON$"):
+        s.read_log()
 
 
 def test_writes_leave_no_temp_files(tmp_path, rig):
