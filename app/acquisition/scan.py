@@ -175,6 +175,7 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
         raise SessionError(f"session {session.path}: no [acquisition] lab recorded; pass --lab")
     lab = load_lab(lab_path)
     render = recorded.get("render", {})
+    options = _recorded_options(session, render) if lab.simulated else None
     given = {"scene": (request.scene, session.scene), "seed": (request.seed, session.seed),
              "rows": (request.rows, session.rig.n_rows), "cols": (request.cols, session.rig.n_cols),
              "held-out": (list(request.held_out) if request.held_out is not None else None, session.held_out),
@@ -184,11 +185,8 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
             raise ValueError(f"--{flag} {asked} differs from the session's recorded {have!r} ({session.path})")
     if request.rig is not None:
         raise ValueError("--rig cannot change on --resume: the session records its rig")
-    options = None
-    if lab.simulated:
-        if session.scene is None:
-            raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
-        options = _recorded_options(session, render)
+    if lab.simulated and session.scene is None:
+        raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
     planner_path = request.planner_config or acq.get("planner_config")
     return ScanSetup(session.path, lab, session.rig, session.scene, session.object_name, options,
                      tuple(session.held_out), load_planner_config(planner_path), session, planner_path=planner_path)

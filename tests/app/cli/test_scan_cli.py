@@ -329,3 +329,15 @@ def test_resume_after_a_torn_log_line_finishes_it_and_the_log_reads_whole(refere
     records = Session.open(copy).read_log()
     torn = [r for r in records if r["event"] == "log_torn_line"]
     assert [r["line"] for r in torn] == [n_lines] and records[-1]["event"] == "acquisition_finished"
+
+
+def test_resume_of_a_session_recorded_with_spp_0_is_refused_naming_the_record(reference: Path, tmp_path: Path,
+                                                                             capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    manifest = copy / "session.toml"
+    manifest.write_text(manifest.read_text().replace("[render]\nspp = 2", "[render]\nspp = 0", 1))
+    before = snapshot(copy)
+    code = main(["scan", "--resume", str(copy), "--spp", "16"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "its recorded [render]/seed cannot be rendered (--spp 0" in err
+    assert snapshot(copy) == before
