@@ -73,7 +73,8 @@ def add_scan_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lab", help="lab TOML (default configs/lab-sim.toml; on --resume the recorded one)")
     p.add_argument("--out", help="session directory to create")
     p.add_argument("--resume", action="store_true",
-                   help="finish an interrupted session: captures only what is not stored and verified")
+                   help="finish an interrupted session (its session.toml is required): captures only what is not "
+                        "stored and verified; a damaged capture is set aside (.damaged-<UTC>) and captured again")
     p.add_argument("--object", help="name of the scanned object (default: the scene's name)")
     p.add_argument("--held-out", help="extra lamps captured for checking, not for estimation (comma list)")
     p.add_argument("--config", help="estimation TOML whose [planner] plans the lamps (default configs/estimation.toml)")
