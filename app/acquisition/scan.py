@@ -21,6 +21,7 @@ from app.acquisition.run import AcquisitionResult, acquire
 from app.acquisition.simulate import SimOptions
 from app.acquisition.turntable import SimTurntable
 from app.configs import configs_dir, rig_for
+from app.image_size import check_sides
 from app.session.atomic import is_temp_file
 from app.session.store import MANIFEST, TRUTH, Session, SessionError
 from estimation.core.rig import RigConfig
@@ -70,16 +71,68 @@ class ScanSetup:
 
 def prepare(request: ScanRequest) -> ScanSetup:
     """Check the request against the lab config and (on --resume) the recorded session; no side effects."""
+    check_request(request)
     out = Path(request.out)
-    if request.resume and (out / MANIFEST).is_file():
-        return _prepare_resume(request, Session.open(out, require_range=False))
+    if request.resume:
+        if not (out / MANIFEST).is_file():
+            raise SessionError(nothing_to_resume(out))
+        return _prepare_resume(request, Session.open(out, require_range=False, damaged_ok=True))
+    return _prepare_new(request, clear_debris=_check_new_out(out))
+
+
+def _check_new_out(out: Path) -> bool:
+    """A new session's directory is absent, empty, or holds only leftovers of an interrupted first write (True:
+    they are moved aside when the session is created)."""
     debris = _only_debris(out)
-    if not request.resume and out.is_dir() and any(out.iterdir()):
-        raise SessionError(f"session {out}: a non-empty directory already exists; finish it with "
-                           f"`refscan scan --resume {out}` or choose another --out")
-    if request.resume and out.is_dir() and any(out.iterdir()) and not debris:
-        raise SessionError(f"session {out}: {MANIFEST} is missing; this is not a session to resume")
-    return _prepare_new(request, clear_debris=request.resume and debris)
+    if out.exists() and not out.is_dir():
+        raise SessionError(f"session {out}: exists and is not a directory; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not debris:
+        if (out / MANIFEST).is_file():
+            raise SessionError(f"session {out}: a non-empty directory already exists; finish it with "
+                               f"`refscan scan --resume {out}` or choose another --out")
+        raise SessionError(f"session {out}: a non-empty directory that is not a session already exists (no "
+                           f"{MANIFEST}; it holds: {_listing(out)}); choose another --out")
+    return debris
+
+
+def nothing_to_resume(out: Path) -> str:
+    """Why `--resume out` is refused when out has no session.toml: what the directory holds, and what to run."""
+    again = f"start the session with: refscan scan --out {out} and the options of the first run"
+    if not out.exists():
+        return f"session {out}: nothing to resume: the directory does not exist (nothing was recorded); {again}"
+    if not out.is_dir():
+        return f"session {out}: nothing to resume: it is a file, not a session directory"
+    if not any(out.iterdir()):
+        return f"session {out}: nothing to resume: the directory is empty (no {MANIFEST}); {again}"
+    if _only_debris(out):
+        return (f"session {out}: nothing to resume: no {MANIFEST}, only leftovers of an interrupted first write "
+                f"({_listing(out)}); {again} (the leftovers are moved aside, never deleted)")
+    return (f"session {out}: has no {MANIFEST}, so it cannot be resumed (it holds: {_listing(out)}); start a new "
+            "session with: refscan scan --out ANOTHER_DIR")
+
+
+def next_step(out: Path) -> str:
+    """The hint after a failed scan: resume what was recorded, or run again when nothing was (no session.toml)."""
+    if (Path(out) / MANIFEST).is_file():
+        return f"continue with: refscan scan --resume {out}"
+    return f"nothing was recorded in {out}; fix the cause and run the same refscan scan --out {out} again"
+
+
+# How many entries of a directory a message names before it says how many more there are (one readable line).
+LISTED_ENTRIES = 8
+
+
+def _listing(out: Path) -> str:
+    """The names in a directory, sorted, folders with a trailing '/', at most LISTED_ENTRIES of them."""
+    names = sorted(e.name + ("/" if e.is_dir() else "") for e in out.iterdir())
+    more = len(names) - LISTED_ENTRIES
+    return ", ".join(names[:LISTED_ENTRIES]) + (f", ... ({more} more)" if more > 0 else "")
+
+
+def check_request(request: ScanRequest) -> None:
+    """The numbers of a request, before anything else: sizes, spp >= 1, bounces >= 0, seed >= 0 (0 is a value)."""
+    check_sides(request.rows, request.cols)
+    sim_options(request.spp, request.bounces, request.noise, request.seed)
 
 
 def _only_debris(out: Path) -> bool:
@@ -91,7 +144,8 @@ def _only_debris(out: Path) -> bool:
 def sim_options(spp: int | None, bounces: int | None, noise: str | None, seed: int | None) -> SimOptions:
     """Render options of the simulated digitizer, the defaults filling what was not given."""
     given = {"spp": spp, "bounces": bounces, "noise": noise}
-    return SimOptions(seed=seed or 0, **{k: v if given[k] is None else given[k] for k, v in RENDER_DEFAULTS.items()})
+    return SimOptions(seed=0 if seed is None else seed,
+                      **{k: v if given[k] is None else given[k] for k, v in RENDER_DEFAULTS.items()})
 
 
 def _prepare_new(request: ScanRequest, clear_debris: bool) -> ScanSetup:
@@ -121,6 +175,7 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
         raise SessionError(f"session {session.path}: no [acquisition] lab recorded; pass --lab")
     lab = load_lab(lab_path)
     render = recorded.get("render", {})
+    options = _recorded_options(session, render) if lab.simulated else None
     given = {"scene": (request.scene, session.scene), "seed": (request.seed, session.seed),
              "rows": (request.rows, session.rig.n_rows), "cols": (request.cols, session.rig.n_cols),
              "held-out": (list(request.held_out) if request.held_out is not None else None, session.held_out),
@@ -130,14 +185,20 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
             raise ValueError(f"--{flag} {asked} differs from the session's recorded {have!r} ({session.path})")
     if request.rig is not None:
         raise ValueError("--rig cannot change on --resume: the session records its rig")
-    options = None
-    if lab.simulated:
-        if session.scene is None:
-            raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
-        options = SimOptions(seed=session.seed or 0, **{k: render.get(k, v) for k, v in RENDER_DEFAULTS.items()})
+    if lab.simulated and session.scene is None:
+        raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
     planner_path = request.planner_config or acq.get("planner_config")
     return ScanSetup(session.path, lab, session.rig, session.scene, session.object_name, options,
                      tuple(session.held_out), load_planner_config(planner_path), session, planner_path=planner_path)
+
+
+def _recorded_options(session: Session, render: dict) -> SimOptions:
+    """The render options a session recorded (refscan scan's defaults where it recorded none)."""
+    try:
+        return SimOptions(seed=session.seed or 0, **{k: render.get(k, v) for k, v in RENDER_DEFAULTS.items()})
+    except (TypeError, ValueError) as exc:
+        raise SessionError(f"session {session.path}: its recorded [render]/seed cannot be rendered ({exc}); "
+                           "it cannot be resumed: start a new session with refscan scan --out ANOTHER_DIR") from None
 
 
 def _check_held_out(lamps: tuple[int, ...], rig: RigConfig) -> tuple[int, ...]:

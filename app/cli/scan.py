@@ -14,6 +14,7 @@ from app.acquisition.run import AcquisitionError
 from app.acquisition.turntable import SimTurntable
 from app.cli.progress import ProgressBar
 from app.configs import configs_dir, rig_for
+from estimation.core.rig import MIN_COLS, MIN_ROWS
 from sim.scenes import SCENE_NAMES
 
 EXIT_DEVICE = 1
@@ -53,11 +54,13 @@ def _add_render_args(p: argparse.ArgumentParser) -> None:
     """What the simulated digitizer renders (simulated labs only)."""
     p.add_argument("--scene", help=f"simulated lab: what is on the turntable (default duck): {', '.join(SCENE_NAMES)}")
     p.add_argument("--rig", help="rig TOML (default configs/rig.toml)")
-    p.add_argument("--rows", type=int, help="image rows (default: the rig's)")
-    p.add_argument("--cols", type=int, help="image columns (default: the rig's)")
-    p.add_argument("--seed", type=int, help="simulated lab: random seed of renders and sensor noise (default 0)")
-    p.add_argument("--spp", type=int, help="simulated lab: indirect paths per pixel (default 16)")
-    p.add_argument("--bounces", type=int, help="simulated lab: reflections after the first (default 3)")
+    p.add_argument("--rows", type=int, help=f"image rows, >= {MIN_ROWS} and within the machine's memory "
+                   "(docs/acquisition.md, Image size; default: the rig's)")
+    p.add_argument("--cols", type=int, help=f"image columns, >= {MIN_COLS} and within the machine's memory "
+                   "(default: the rig's)")
+    p.add_argument("--seed", type=int, help="simulated lab: random seed of renders and sensor noise, >= 0 (default 0)")
+    p.add_argument("--spp", type=int, help="simulated lab: indirect paths per pixel, >= 1 (default 16)")
+    p.add_argument("--bounces", type=int, help="simulated lab: reflections after the first, >= 0 (default 3)")
     p.add_argument("--noise", choices=("none", "default"), help="simulated lab: sensor noise model (default default)")
 
 
@@ -70,7 +73,8 @@ def add_scan_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lab", help="lab TOML (default configs/lab-sim.toml; on --resume the recorded one)")
     p.add_argument("--out", help="session directory to create")
     p.add_argument("--resume", action="store_true",
-                   help="finish an interrupted session: captures only what is not stored and verified")
+                   help="finish an interrupted session (its session.toml is required): captures only what is not "
+                        "stored and verified; a damaged capture is set aside (.damaged-<UTC>) and captured again")
     p.add_argument("--object", help="name of the scanned object (default: the scene's name)")
     p.add_argument("--held-out", help="extra lamps captured for checking, not for estimation (comma list)")
     p.add_argument("--config", help="estimation TOML whose [planner] plans the lamps (default configs/estimation.toml)")
@@ -105,7 +109,7 @@ def cmd_scan(a: argparse.Namespace) -> int:
         session, result = scan.run(setup, ProgressView())
     except AcquisitionError as exc:
         print(f"refscan: scan failed: {exc}", file=sys.stderr)
-        print(f"refscan: all lamps are off; continue with: refscan scan --resume {setup.out}", file=sys.stderr)
+        print(f"refscan: all lamps are off; {scan.next_step(setup.out)}", file=sys.stderr)
         return EXIT_DEVICE
     print(scan.format_summary(session, result))
     return 0

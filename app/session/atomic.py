@@ -6,8 +6,10 @@ import contextlib
 import hashlib
 import os
 import secrets
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 TEMP_MARKER = ".tmp-"
 
@@ -64,6 +66,25 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     fsync_dir(path.parent)
 
 
+@contextlib.contextmanager
+def atomic_dir(path: str | Path) -> Iterator[Path]:
+    """Yield a new temp directory next to `path` to fill; on success it is renamed to `path` (which must not exist,
+    or be an empty directory), on failure it and only it is removed: `path` is never touched by a failed build."""
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise FileExistsError(f"{path}: exists and is not an empty directory")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}{TEMP_MARKER}{secrets.token_hex(4)}")
+    tmp.mkdir()
+    try:
+        yield tmp
+        os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(path.parent)
+
+
 def write_bytes(path: str | Path, data: bytes) -> None:
     """Atomically replace `path` with `data`."""
     with atomic_path(path) as tmp:
@@ -76,11 +97,33 @@ def write_text(path: str | Path, text: str) -> None:
 
 
 def append_line(path: str | Path, line: str) -> None:
-    """Append one line (newline added) and flush it to disk before returning."""
+    """Append one line (newline added) and flush it to disk before returning; a torn (unterminated) last line that
+    an interrupted append left is finished with a newline first, so the new line never glues onto it."""
+    head = "\n" if unterminated_tail(path) else ""
     with open(path, "a", encoding="utf-8") as f:
-        f.write(line.rstrip("\n") + "\n")
+        f.write(head + line.rstrip("\n") + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+def unterminated_tail(path: str | Path) -> bytes:
+    """The bytes after a file's last newline (b"" when it ends with one, is empty or does not exist)."""
+    try:
+        with open(path, "rb") as f:
+            end = f.seek(0, os.SEEK_END)
+            if end == 0 or _byte_at(f, end - 1) == b"\n":
+                return b""
+            f.seek(0)
+            data = f.read()
+    except FileNotFoundError:
+        return b""
+    return data[data.rfind(b"\n") + 1:]
+
+
+def _byte_at(f: BinaryIO, offset: int) -> bytes:
+    """The byte at `offset` of an open binary file."""
+    f.seek(offset)
+    return f.read(1)
 
 
 def sha256_file(path: str | Path) -> str:

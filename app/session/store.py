@@ -194,6 +194,7 @@ class Session:
         self._path = Path(path)
         self._data = data
         self._rig = rig
+        self._damaged: dict[int, str] = {}
 
     # ------------------------------------------------------------ construction
 
@@ -213,15 +214,20 @@ class Session:
         return session
 
     @classmethod
-    def open(cls, path: str | Path, *, require_range: bool = True, verify: bool = False) -> Session:
-        """Open and validate a session (manifest, rig, images, shapes); verify also checks capture sha256."""
+    def open(cls, path: str | Path, *, require_range: bool = True, verify: bool = False,
+             damaged_ok: bool = False) -> Session:
+        """Open and validate a session (manifest, rig, images, shapes); verify also checks capture sha256.
+
+        damaged_ok (resume): a listed capture that is missing, altered (sha256) or unreadable is not an error but
+        "not done" (damaged_captures(), pending_lamps()), to be captured again after set_aside_damaged().
+        """
         path = Path(path)
         if not path.is_dir():
             raise SessionError(f"session {path}: no such directory")
         data = _read_manifest(path)
         rig = _validate_manifest(path, data)
         session = cls(path, data, rig)
-        session._validate_files(require_range, verify)
+        session._validate_files(require_range, verify, damaged_ok)
         return session
 
     # ------------------------------------------------------------ manifest properties
@@ -326,12 +332,41 @@ class Session:
         return dict(entry) if entry is not None else None
 
     def verify_capture(self, lamp: int) -> bool:
-        """True when the lamp is listed, its file exists and its bytes match the recorded sha256."""
+        """True when the lamp is listed, its file exists and its bytes match the recorded sha256 (and open found it
+        readable)."""
         entry = self._captures.get(capture_key(lamp))
-        if entry is None:
+        if entry is None or lamp in self._damaged:
             return False
         file = self._path / entry["file"]
         return file.is_file() and atomic.sha256_file(file) == entry["sha256"]
+
+    def damaged_captures(self) -> dict[int, str]:
+        """Listed captures that open(damaged_ok=True) found missing, altered or unreadable: lamp -> why."""
+        return dict(self._damaged)
+
+    def set_aside_damaged(self, lamps: list[int]) -> list[int]:
+        """Of `lamps`, the damaged captures set aside: each file renamed to lamp_XXX.exr.damaged-<UTC stamp> (never
+        deleted), its entry dropped from the manifest, one `capture_set_aside` log line; returns those lamps."""
+        done = [lamp for lamp in lamps if lamp in self._damaged]
+        for lamp in done:
+            aside = self._move_aside(capture_file(lamp), "damaged")
+            del self._data["captures"][capture_key(lamp)]
+            self._save()
+            self.log("capture_set_aside", lamp=lamp, file=capture_file(lamp), reason=self._damaged.pop(lamp),
+                     aside=aside)
+        return done
+
+    def _move_aside(self, name: str, why: str) -> str | None:
+        """Rename a session file to <name>.<why>-<UTC stamp> (never deleting it); the new name, None if absent."""
+        file = self._path / name
+        if not file.is_file():
+            return None
+        aside = _aside_name(file, why)
+        try:
+            os.rename(file, aside)
+        except OSError as e:
+            raise self._err(f"{name}: cannot move it aside to {aside.name} ({_one_line(e)})") from None
+        return str(aside.relative_to(self._path))
 
     def pending_lamps(self) -> list[int]:
         """Planned and held-out lamps whose capture is not done (resume order: plan, then held-out)."""
@@ -422,33 +457,48 @@ class Session:
     # ------------------------------------------------------------ log
 
     def log(self, event: str, **fields: object) -> None:
-        """Append {"t": now, "event": event, **fields} to log.jsonl and fsync it."""
+        """Append {"t": now, "event": event, **fields} to log.jsonl and fsync it; a torn last line (an interrupted
+        append) is finished first and reported by a log_torn_line record, so nothing glues onto it."""
         if not isinstance(event, str) or not event:
             raise self._err(f"{LOG}: event must be a non-empty string, got {event!r}")
         if "t" in fields:
             raise self._err(f"{LOG}: field name 't' is reserved for the time")
+        now = utc_now()
         try:
-            line = _json_dumps({"t": utc_now(), "event": event, **fields})
+            line = _json_dumps({"t": now, "event": event, **fields})
         except (TypeError, ValueError) as e:
             raise self._err(f"{LOG}: event {event} cannot be written ({e})") from None
-        atomic.append_line(self._path / LOG, line)
+        file = self._path / LOG
+        torn = atomic.unterminated_tail(file)
+        if torn and not _parses(torn):
+            atomic.append_line(file, _json_dumps(_torn_record(now, _count_lines(file), len(torn))))
+        atomic.append_line(file, line)
 
     def read_log(self) -> list[dict]:
-        """Every log record in order; a torn last line (interrupted append) is skipped."""
+        """Every log record in order. A torn line (an interrupted append: the unterminated last line, or a line
+        that the next append finished and followed by its log_torn_line record) is skipped and reported by a
+        log_torn_line record; any other unparseable line is an error naming it."""
         file = self._path / LOG
         if not file.exists():
             return []
-        lines = file.read_text(encoding="utf-8").splitlines()
-        records = []
-        for i, line in enumerate(lines):
+        *lines, tail = file.read_bytes().split(b"\n")
+        records: list = []
+        torn_at = None
+        for number, line in enumerate(lines, start=1):
             if not line.strip():
                 continue
-            try:
-                records.append(json.loads(line))
-            except ValueError:
-                if i == len(lines) - 1:
-                    break
-                raise self._err(f"{LOG} line {i + 1} is not valid JSON") from None
+            ok, record = _parse_line(line)
+            if torn_at is not None and not (ok and _reports_torn(record, torn_at)):
+                raise self._err(f"{LOG} line {torn_at} is not valid JSON")
+            torn_at = None if ok else number
+            if ok:
+                records.append(record)
+        if torn_at is not None:
+            raise self._err(f"{LOG} line {torn_at} is not valid JSON")
+        if tail.strip():
+            ok, record = _parse_line(tail)
+            stamp = datetime.fromtimestamp(file.stat().st_mtime, UTC).isoformat(timespec="milliseconds")
+            records.append(record if ok else _torn_record(stamp.replace("+00:00", "Z"), len(lines) + 1, len(tail)))
         return records
 
     # ------------------------------------------------------------ summary
@@ -584,12 +634,31 @@ class Session:
             raise self._err(f"{name} is NaN everywhere")
         return ch
 
-    def _validate_files(self, require_range: bool, verify: bool) -> None:
+    def _capture_damage(self, lamp: int) -> str | None:
+        """Why a listed capture is not done (missing, altered, unreadable), or None; the sha256 is checked before
+        the file is decoded, so an altered file is never read."""
+        name = capture_file(lamp)
+        if not (self._path / name).is_file():
+            return f"{name} is missing"
+        if not self.verify_capture(lamp):
+            return f"{name} does not match its sha256 in {MANIFEST} (altered or incomplete)"
+        try:
+            self._read_image(name, RGB)
+        except SessionError as e:
+            return str(e).removeprefix(f"session {self._path}: ")
+        return None
+
+    def _validate_files(self, require_range: bool, verify: bool, damaged_ok: bool) -> None:
         """Check range, every listed capture and truth against the rig (open's file checks)."""
         if require_range or (self._path / RANGE).exists():
             self._read_image(RANGE, ("r",))
         for lamp in self.captured_lamps():
             name = capture_file(lamp)
+            if damaged_ok:
+                damage = self._capture_damage(lamp)
+                if damage is not None:
+                    self._damaged[lamp] = damage
+                continue
             if not (self._path / name).is_file():
                 raise self._err(f"capture {name} is missing")
             self._read_image(name, RGB)
@@ -597,6 +666,41 @@ class Session:
                 raise self._err(f"{name} does not match its sha256 in {MANIFEST} (modified or incomplete)")
         if (self._path / TRUTH).exists():
             self._read_image(TRUTH, PARAM_CHANNELS)
+
+
+# ---------------------------------------------------------------- log lines
+
+TORN_EVENT = "log_torn_line"
+
+
+def _torn_record(t: str, line: int, n_bytes: int) -> dict:
+    """The log record that reports a torn line (kept in the file as it was, skipped by read_log)."""
+    return {"t": t, "event": TORN_EVENT, "level": "warning", "line": line, "bytes": n_bytes,
+            "message": f"{LOG} line {line} was torn by an interrupted append ({n_bytes} bytes); it is skipped"}
+
+
+def _reports_torn(record: object, line: int) -> bool:
+    """True for the log_torn_line record of that line."""
+    return isinstance(record, dict) and record.get("event") == TORN_EVENT and record.get("line") == line
+
+
+def _parse_line(line: bytes) -> tuple[bool, object]:
+    """(True, the JSON value) of one log line, or (False, None) when it is not UTF-8 JSON."""
+    try:
+        return True, json.loads(line.decode("utf-8"))
+    except ValueError:
+        return False, None
+
+
+def _parses(line: bytes) -> bool:
+    """True when a log line is complete JSON."""
+    return _parse_line(line)[0]
+
+
+def _count_lines(file: Path) -> int:
+    """The number of lines of a file, an unterminated last one included."""
+    data = file.read_bytes()
+    return data.count(b"\n") + (1 if data and not data.endswith(b"\n") else 0)
 
 
 # ---------------------------------------------------------------- manifest validation
@@ -651,6 +755,17 @@ def _check_extra(path: Path, extra: dict | None) -> dict:
     return copy.deepcopy(extra)
 
 
+def _aside_name(path: Path, why: str) -> Path:
+    """A free sibling name to move `path` aside to: <name>.<why>-<UTC stamp>[-n]."""
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    aside = path.with_name(f"{path.name}.{why}-{stamp}")
+    n = 1
+    while aside.exists():
+        n += 1
+        aside = path.with_name(f"{path.name}.{why}-{stamp}-{n}")
+    return aside
+
+
 def _make_room(path: Path, overwrite: bool) -> Path | None:
     """Ensure `path` is an empty directory; with overwrite a non-empty one is renamed aside (returned)."""
     if path.exists() and not path.is_dir():
@@ -660,12 +775,7 @@ def _make_room(path: Path, overwrite: bool) -> Path | None:
         if not overwrite:
             raise SessionError(f"session {path}: a non-empty directory already exists; resume it with "
                                "Session.open, choose another path, or pass overwrite=True to move it aside")
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        replaced = path.with_name(f"{path.name}.replaced-{stamp}")
-        n = 1
-        while replaced.exists():
-            n += 1
-            replaced = path.with_name(f"{path.name}.replaced-{stamp}-{n}")
+        replaced = _aside_name(path, "replaced")
         try:
             os.rename(path, replaced)
         except OSError as e:

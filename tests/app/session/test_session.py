@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import tomllib
 
@@ -189,6 +190,56 @@ def test_verify_capture_detects_a_modified_file(tmp_path, rig):
         Session.open(s.path, verify=True)
 
 
+def _with_damaged_capture(tmp_path, rig) -> tuple[Session, bytes]:
+    """A session planning 9, 4, 7 whose capture of lamp 4 was cut in half after it was recorded."""
+    s = _session(tmp_path, rig)
+    s.set_plan([9, 4, 7])
+    s.write_capture(9, _rgb(1))
+    s.write_capture(4, _rgb(2))
+    file = s.path / capture_file(4)
+    file.write_bytes(file.read_bytes()[:100])
+    return s, file.read_bytes()
+
+
+def test_open_refuses_an_unreadable_capture_unless_damaged_ok(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    with pytest.raises(SessionError, match=r"captures/lamp_004\.exr: not a readable OpenEXR file"):
+        Session.open(s.path)
+
+
+def test_open_damaged_ok_counts_an_altered_capture_as_not_done(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    t = Session.open(s.path, damaged_ok=True)
+    assert list(t.damaged_captures()) == [4] and "does not match its sha256" in t.damaged_captures()[4]
+    assert t.pending_lamps() == [4, 7]
+
+
+def test_open_damaged_ok_counts_a_listed_capture_whose_file_is_gone_as_not_done(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    (s.path / capture_file(9)).unlink()
+    t = Session.open(s.path, damaged_ok=True)
+    assert t.damaged_captures()[9] == "captures/lamp_009.exr is missing" and t.pending_lamps() == [9, 4, 7]
+
+
+def test_set_aside_damaged_renames_the_file_drops_the_entry_and_logs_it(tmp_path, rig):
+    s, damaged = _with_damaged_capture(tmp_path, rig)
+    t = Session.open(s.path, damaged_ok=True)
+    assert t.set_aside_damaged([4, 7]) == [4]
+    (aside,) = (s.path / "captures").glob("lamp_004.exr.damaged-*")
+    assert aside.read_bytes() == damaged and not (s.path / capture_file(4)).exists()
+    assert Session.open(s.path).captured_lamps() == [9] and t.damaged_captures() == {}
+    record = t.read_log()[-1]
+    assert (record["event"], record["lamp"], record["aside"]) == ("capture_set_aside", 4, f"captures/{aside.name}")
+
+
+def test_a_damaged_capture_set_aside_and_written_again_is_done(tmp_path, rig):
+    s, _ = _with_damaged_capture(tmp_path, rig)
+    t = Session.open(s.path, damaged_ok=True)
+    t.set_aside_damaged([4])
+    t.write_capture(4, _rgb(2))
+    assert Session.open(s.path, verify=True).pending_lamps() == [7]
+
+
 def test_pending_lamps_skips_done_captures_in_plan_order(tmp_path, rig):
     s = _session(tmp_path, rig)
     s.set_plan([9, 4, 7])
@@ -233,12 +284,72 @@ def test_log_round_trip(tmp_path, rig):
     assert records[-1]["t"].endswith("Z")
 
 
-def test_read_log_skips_torn_last_line(tmp_path, rig):
+TORN = '{"t": "2025-01-01T00:00:00.000Z", "ev'
+
+
+def _torn(s: Session, fragment: str = TORN) -> None:
+    """Leave the log as a kill -9 in the middle of an append would: an unterminated fragment of a line."""
+    with open(s.path / "log.jsonl", "a") as f:
+        f.write(fragment)
+
+
+def test_read_log_skips_a_torn_last_line_and_reports_it(tmp_path, rig):
     s = _session(tmp_path, rig)
     s.log("a")
-    with open(s.path / "log.jsonl", "a") as f:
-        f.write('{"t": "2025-01-01T00:00:00.000Z", "ev')
+    _torn(s)
+    records = s.read_log()
+    assert [r["event"] for r in records] == ["session_created", "a", "log_torn_line"]
+    assert (records[-1]["line"], records[-1]["bytes"], records[-1]["level"]) == (3, len(TORN), "warning")
+
+
+def test_log_after_a_torn_line_finishes_it_instead_of_gluing_onto_it(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s)
+    s.log("b", lamp=3)
+    lines = (s.path / "log.jsonl").read_text().splitlines()
+    assert lines[1] == TORN and json.loads(lines[2])["event"] == "log_torn_line"
+    assert json.loads(lines[3])["event"] == "b"
+
+
+def test_read_log_after_a_finished_torn_line_skips_it_and_reads_on(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s)
+    s.log("b", lamp=3)
+    s.log("c")
+    records = s.read_log()
+    assert [r["event"] for r in records] == ["session_created", "log_torn_line", "b", "c"]
+    assert records[1]["line"] == 2 and records[2]["lamp"] == 3
+
+
+def test_read_log_of_a_line_torn_inside_a_utf8_character_reports_it(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    with open(s.path / "log.jsonl", "ab") as f:
+        f.write('{"t": "2025-01-01T00:00:00.000Z", "event": "x", "object": "caf\u00e9'.encode()[:-1])
+    assert s.read_log()[-1]["event"] == "log_torn_line"
+
+
+def test_an_unterminated_but_complete_last_line_is_read_and_finished_without_a_report(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s, '{"t": "2025-01-01T00:00:00.000Z", "event": "a"}')
     assert [r["event"] for r in s.read_log()] == ["session_created", "a"]
+    s.log("b")
+    assert [r["event"] for r in s.read_log()] == ["session_created", "a", "b"]
+
+
+def test_a_bad_line_in_the_middle_of_the_log_is_an_error_naming_it(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    with open(s.path / "log.jsonl", "a") as f:
+        f.write(TORN + '{"t": "2025-01-01T00:00:00.000Z", "event": "glued"}\n')
+    s.log("b")
+    with pytest.raises(SessionError, match=r"log\.jsonl line 2 is not valid JSON$"):
+        s.read_log()
+
+
+def test_a_bad_last_line_that_is_terminated_is_an_error_not_a_torn_line(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _torn(s, TORN + "\n")
+    with pytest.raises(SessionError, match=r"log\.jsonl line 2 is not valid JSON$"):
+        s.read_log()
 
 
 def test_writes_leave_no_temp_files(tmp_path, rig):
