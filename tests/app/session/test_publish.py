@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -69,15 +70,15 @@ def test_a_reader_during_rewrites_gets_one_complete_result_every_time(session):
     writer.start()
     try:
         reader = Session.open(session.path)
-        seen = set()
-        for _ in range(150):
+        seen, deadline = set(), time.monotonic() + 60
+        while len(seen) < 20 and time.monotonic() < deadline:                 # reads across 20 rewrites
             res = reader.read_results("local")
             assert float(res.params["rho_d"][0, 0, 0]) == res.report["k"]      # maps and report of one result
             seen.add(res.report["k"])
     finally:
         stop.set()
         writer.join()
-    assert len(seen) > 1                                                      # the reads did meet rewrites
+    assert len(seen) >= 20
 
 
 def test_missing_results_say_the_method_has_none(session):
