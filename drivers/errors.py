@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+from drivers.lamp_readback import LampReadback
+
 
 class DeviceError(Exception):
-    """Base of all driver errors: `device: step: detail`."""
+    """Base of all driver errors: `device: step: detail`; `lamps` is the lamp bank's final read-back when the
+    error left a connect or close that switched the lamps off and read them back (None otherwise)."""
+
+    lamps: LampReadback | None = None
 
     def __init__(self, device: str, step: str, detail: str) -> None:
         self.device = device
@@ -55,6 +60,14 @@ class ReadbackMismatch(DeviceError):
             for lamp, unit, coil, exp, act in mismatches
         ]
         super().__init__(device, step, "read-back mismatch: " + "; ".join(parts))
+
+
+class LampsNotOff(DeviceError):
+    """The final switch-off left lamps reading on, or the coils could not be read back at all."""
+
+    def __init__(self, device: str, step: str, readback: LampReadback) -> None:
+        super().__init__(device, step, readback.summary())
+        self.lamps = readback
 
 
 class ImageError(DeviceError):

@@ -19,13 +19,17 @@ from drivers.errors import (
     DeviceError,
     DeviceTimeout,
     Disconnected,
+    LampsNotOff,
     ProtocolError,
     ReadbackMismatch,
 )
+from drivers.lamp_readback import LampReadback
 from drivers.modbus_transport import ModbusTransport
 
 log = logging.getLogger(__name__)
 RETRYABLE = (DeviceTimeout, Disconnected, DeviceBusy, ProtocolError)  # coil reads/writes are idempotent
+LINK_LOST = (DeviceTimeout, Disconnected, ProtocolError)  # the final switch-off tries one fresh connection after these
+LOCK_WAIT = 10.0  # s the final switch-off waits for the bus lock (a request in flight ends within its timeout)
 
 
 class LampBank(ClosesOnExit):
@@ -44,6 +48,7 @@ class LampBank(ClosesOnExit):
         self._on_since: dict[int, float] = {}
         self._last_frame = float("-inf")
         self._connected = False
+        self.readback: LampReadback | None = None  # the last final switch-off's read-back (shut_off)
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._atexit = functools.partial(_all_off_at_exit, weakref.ref(self))
@@ -65,11 +70,14 @@ class LampBank(ClosesOnExit):
         if self.config.transport == "tcp" and self.config.port == 0:
             raise ConfigError("lamp_bank.port", "0 only means 'let the simulator pick'; pass the lab's real port")
         with self._lock:
-            self._transport.connect("connect")
-            self._connected = True
             try:
+                self._transport.connect("connect")
+                self._connected = True
                 self._switch("connect: all off", [False] * self.n_lamps)
-            except BaseException:
+            except BaseException as exc:
+                readback = self.shut_off()
+                if isinstance(exc, DeviceError):
+                    exc.lamps = readback
                 self._transport.close()
                 self._connected = False
                 raise
@@ -108,17 +116,41 @@ class LampBank(ClosesOnExit):
                 self._best_effort_off(step, exc)
                 raise
 
+    def shut_off(self) -> LampReadback:
+        """The final switch-off: every coil written off, then every coil read back, whatever state the link is in
+        (one fresh connection if it dropped or never came up). Never raises: the LampReadback says what was read,
+        or why nothing could be; it is also kept as `readback`."""
+        if not self._lock.acquire(timeout=LOCK_WAIT):
+            readback = LampReadback.unknown(self.device, f"the bus stayed busy for {LOCK_WAIT:.0f} s")
+        else:
+            try:
+                readback = self._off_and_read_back()
+            finally:
+                self._lock.release()
+        self.readback = readback
+        if readback.all_off:
+            log.info("%s: final switch-off: %s", self.device, readback.summary())
+        else:
+            log.error("%s: final switch-off: %s", self.device, readback.summary())
+        return readback
+
     def close(self) -> None:
-        """Switch every lamp off (verified), stop the watchdog and close the bus."""
+        """Switch every lamp off and read them back (shut_off), stop the watchdog and close the bus; LampsNotOff
+        (carrying the read-back) if a lamp still reads on or the coils could not be read."""
         self._stop_watchdog()
         with self._lock:
+            if not self._connected:   # never connected, or closed: only the link a shut_off may have opened
+                self._transport.close()
+                atexit.unregister(self._atexit)
+                return
             try:
-                if self._connected:
-                    self.all_off()
+                readback = self.shut_off()
             finally:
                 self._transport.close()
                 self._connected = False
                 atexit.unregister(self._atexit)
+        if not readback.all_off:
+            raise LampsNotOff(self.device, "close", readback)
 
     # ------------------------------------------------------------ switching
     def _check_lamps(self, lamps: Iterable[int]) -> set[int]:
@@ -223,6 +255,40 @@ class LampBank(ClosesOnExit):
         if not self._connected:
             raise Disconnected(self.device, step, "not connected (call connect() first)")
 
+    def _off_and_read_back(self) -> LampReadback:
+        """Write every run off and read every unit back; after a lost link, once more on a fresh connection."""
+        failures: list[str] = []
+        for fresh in (False, True):
+            if fresh:
+                self._transport.close()
+                try:
+                    self._transport.connect("final off: reconnect")
+                except DeviceError as exc:
+                    return LampReadback.unknown(self.device, "; ".join([*failures, exc.detail]))
+            lost = False
+            for unit in self._units:
+                for start, lamps in self._runs(unit):
+                    try:
+                        self._bus("final off", self._transport.write_coils, unit, start, [False] * len(lamps))
+                    except DeviceError as exc:
+                        failures.append(f"switch-off of unit {unit}: {exc.detail}")
+                        lost = lost or isinstance(exc, LINK_LOST)
+            self._set_commanded([False] * self.n_lamps)
+            try:
+                states = [False] * self.n_lamps
+                for unit in self._units:
+                    for lamp, on in self._read_unit(unit, "final off: read back"):
+                        states[lamp] = on
+            except DeviceError as exc:
+                failures.append(f"read-back: {exc.detail}")
+                if fresh or not isinstance(exc, LINK_LOST):
+                    return LampReadback.unknown(self.device, "; ".join(failures))
+                continue
+            lamps_on = tuple(lamp for lamp, on in enumerate(states) if on)
+            if not (lamps_on and lost and not fresh):
+                return LampReadback(self.device, True, lamps_on, "; ".join(failures))
+        raise AssertionError("unreachable")  # pragma: no cover
+
     def _best_effort_off(self, step: str, cause: BaseException | None) -> None:
         """Write every coil off, one attempt per run, logging instead of raising."""
         if not self._connected:
@@ -302,9 +368,7 @@ def _all_off_at_exit(ref: weakref.ref[LampBank]) -> None:
         return
     bank._stop.set()
     try:
-        bank.all_off()
-    except Exception as exc:
-        log.error("%s: all-off at interpreter exit failed: %s", bank.device, exc)
+        bank.shut_off()
     finally:
         bank._transport.close()
         bank._connected = False

@@ -3,16 +3,25 @@ back."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import re
+import signal
+import subprocess
+import sys
+import tomllib
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 from pymodbus.client import ModbusTcpClient
 
+from app.session.store import toml_dumps
 from drivers.config import LabConfig, load_lab_config
 from sim.lab import SimLab, SimLabConfig, load_sim_config
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
 LAB_SIM = CONFIGS / "lab-sim.toml"
 QUICK_SIM = {"scan_seconds": 0.05, "progress_steps": 2, "home_seconds": 0.01}
 QUICK_DIGITIZER = {"timeout": 0.2, "retries": 2, "retry_delay": 0.02, "progress_timeout": 0.4, "scan_timeout": 5.0,
@@ -61,15 +70,81 @@ def with_line(path: Path, table: str, line: str) -> Path:
 
 def lamps_on_the_wire(lab: SimLab) -> list[int]:
     """Lamps on, read back over Modbus by a separate plain pymodbus client."""
-    host, port = lab.modbus_address
+    return coils_on(lab.modbus_address, lab.config.mapping, lab.config.board_coils)
+
+
+def coils_on(address: tuple[str, int], mapping: Sequence[tuple[int, int]], board_coils: int) -> list[int]:
+    """Lamps whose coil reads on, read by a plain pymodbus client of the test's own (not the driver under test)."""
+    host, port = address
     client = ModbusTcpClient(host, port=port, timeout=1, retries=0)
     assert client.connect()
     try:
         bits = {}
-        for unit in lab.lamp_state.units:
-            reply = client.read_coils(0, count=lab.config.board_coils, device_id=unit)
+        for unit in dict.fromkeys(u for u, _ in mapping):
+            reply = client.read_coils(0, count=board_coils, device_id=unit)
             assert not reply.isError(), reply
             bits[unit] = reply.bits
-        return [lamp for lamp, (unit, coil) in enumerate(lab.config.mapping) if bits[unit][coil]]
+        return [lamp for lamp, (unit, coil) in enumerate(mapping) if bits[unit][coil]]
     finally:
         client.close()
+
+
+def refscan(*args: object) -> list[str]:
+    """The command line of one refscan run of this checkout in a fresh interpreter (run it with cwd=ROOT)."""
+    return [sys.executable, "-m", "app.cli.main", *map(str, args)]
+
+
+def edited_lab_toml(source: Path, out: Path, *, sim: dict[str, Any] | None = None,
+                    relay_faults: dict[str, Any] | None = None) -> Path:
+    """A copy of a simulated lab TOML with [sim] values and [sim.faults.relay] faults changed."""
+    data = tomllib.loads(source.read_text())
+    data["lamp_bank"].pop("profiles", None)   # = the built-in profiles (toml_dumps writes no arrays of tables)
+    data["sim"].update(sim or {})
+    data["sim"].setdefault("faults", {}).setdefault("relay", {}).update(relay_faults or {})
+    out.write_text(toml_dumps(data))
+    return out
+
+
+@dataclasses.dataclass
+class LabProcess:
+    """`refscan sim-lab` running as a process of its own, and a lab TOML that drives it as real hardware."""
+
+    proc: subprocess.Popen
+    lab_toml: Path
+    address: tuple[str, int]
+    mapping: tuple[tuple[int, int], ...]
+    board_coils: int
+
+    def lamps_on(self) -> list[int]:
+        """Lamps whose coil reads on, read by the test's own Modbus client."""
+        return coils_on(self.address, self.mapping, self.board_coils)
+
+
+@contextlib.contextmanager
+def sim_lab_process(lab_toml: Path, workdir: Path, *args: object) -> Iterator[LabProcess]:
+    """Start `refscan sim-lab --config lab_toml ARGS` and yield it once it serves; Ctrl-C and wait at the end."""
+    proc = subprocess.Popen(refscan("sim-lab", "--config", lab_toml, *args), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        lines: list[str] = []
+        while not lines or not lines[-1].startswith("running"):
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read()
+            lines.append(line.strip())
+        found = dict(line.split(": ", 1) for line in lines if ": " in line)
+        tty, (host, port) = found["digitizer serial port"], found["relay board modbus tcp"].rsplit(":", 1)
+        data = tomllib.loads(lab_toml.read_text())
+        data["lamp_bank"].pop("profiles", None)
+        del data["sim"]
+        data["digitizer"]["port"] = tty
+        data["digitizer"]["drop_folder"] = found["drop folder"]
+        data["lamp_bank"]["port"] = int(port)
+        real = workdir / "lab-running.toml"
+        real.write_text(toml_dumps(data))
+        sim = load_sim_config(lab_toml)
+        yield LabProcess(proc, real, (host, int(port)), sim.mapping, sim.board_coils)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+        proc.wait()

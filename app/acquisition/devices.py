@@ -15,13 +15,15 @@ from pathlib import Path
 from typing import Any
 
 from app.acquisition.config import AcquisitionConfig, parse_acquisition_config
-from app.acquisition.errors import device_errors
+from app.acquisition.errors import Interrupted, device_errors
 from app.acquisition.turntable import SimTurntable
 from app.configs import LAB, LabConfigError, load_config
 from drivers.closing import ClosesOnExit
 from drivers.config import LabConfig, parse_lab_config
 from drivers.digitizer import Digitizer, Identity
+from drivers.errors import DeviceError
 from drivers.lamp_bank import LampBank
+from drivers.lamp_readback import LampReadback
 from sim.lab import SimLab, SimLabConfig, parse_sim_config
 from sim.lab import main as sim_lab_main
 
@@ -90,21 +92,30 @@ class LabDevices(ClosesOnExit):
 
     @classmethod
     def connect(cls, config: LabConfig) -> LabDevices:
-        """Open the digitizer (identify, leave a stale scan or fault, home) and the lamp bank (all off, verified)."""
+        """Open the digitizer (identify, leave a stale scan or fault, home) and the lamp bank (all off, verified).
+
+        On any failure the lamp bank is switched off and read back all the same (also when the digitizer failed
+        first); a DeviceError or Interrupted leaving here carries that read-back as `lamps`.
+        """
         digitizer = Digitizer(config.digitizer)
-        bank: LampBank | None = None
+        bank = LampBank(config.lamp_bank)
         try:
             identity = digitizer.identify()
             _recover(digitizer)
-            bank = LampBank(config.lamp_bank).connect()
+            bank.connect()
             digitizer.home()
-        except BaseException:
-            with contextlib.suppress(Exception):
-                if bank is not None:
-                    bank.close()
+        except BaseException as exc:
+            lamps = _lamps_after_failed_connect(bank)
+            if isinstance(exc, (DeviceError, Interrupted)) and exc.lamps is None:
+                exc.lamps = lamps
             digitizer.close()
             raise
         return cls(digitizer, bank, identity)
+
+    @property
+    def lamps(self) -> LampReadback | None:
+        """The lamp bank's last final read-back (after close(), the one close made)."""
+        return self.lamp_bank.readback
 
     def describe(self) -> dict[str, str]:
         """Device names and identity for the session log."""
@@ -113,11 +124,26 @@ class LabDevices(ClosesOnExit):
                 "lamp_bank": self.lamp_bank.device}
 
     def close(self) -> None:
-        """All lamps off (verified) and both links closed; the digitizer is closed even if the bank fails."""
+        """All lamps off and read back, both links closed; the digitizer is closed even if the bank fails. A lamp
+        still on (or a bank that could not be read) is an AcquisitionError carrying the read-back."""
         try:
-            self.lamp_bank.close()
+            with device_errors("close"):
+                self.lamp_bank.close()
         finally:
             self.digitizer.close()
+
+
+def _lamps_after_failed_connect(bank: LampBank) -> LampReadback:
+    """The read-back of a bank whose lab failed to connect: the one its own connect made, or a fresh shut-off."""
+    if bank.connected:
+        with contextlib.suppress(DeviceError):
+            bank.close()
+        return bank.readback or LampReadback.unknown(bank.device, "no read-back was made")
+    if bank.readback is not None:
+        return bank.readback
+    lamps = bank.shut_off()
+    bank.close()
+    return lamps
 
 
 def connect_devices(config: LabConfig) -> LabDevices:

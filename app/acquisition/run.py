@@ -11,6 +11,7 @@ where it stopped and captures only the lamps that are not stored and verified. S
 from __future__ import annotations
 
 import logging
+import signal
 import statistics
 import threading
 import time
@@ -23,14 +24,15 @@ import numpy as np
 
 from app.acquisition.config import AcquisitionConfig
 from app.acquisition.devices import LabDevices
-from app.acquisition.errors import AcquisitionAborted, AcquisitionError, device_failure
+from app.acquisition.errors import AcquisitionAborted, AcquisitionError, Interrupted, device_failure
 from app.acquisition.events import AcquisitionEvent, EventSink, Stage, ignore
 from app.acquisition.image_check import ImageRejected, check_lit_lamps, check_range, check_texture
 from app.acquisition.planning import load_planner_config, log_fields, plan_range
 from app.session.exr import ExrError, read_exr
 from app.session.store import RANGE, Session
 from drivers.digitizer import ScanKind
-from drivers.errors import DeviceBusy, DeviceError, DeviceFault, ImageError, ReadbackMismatch
+from drivers.errors import DeviceBusy, DeviceError, DeviceFault, ImageError, LampsNotOff, ReadbackMismatch
+from drivers.lamp_readback import LampReadback
 from estimation.planning.planner import PlannerConfig
 
 log = logging.getLogger(__name__)
@@ -64,6 +66,7 @@ class AcquisitionResult:
     plan_report: dict | None = None
     timings: list[LampTiming] = field(default_factory=list)
     seconds: float = 0.0
+    lamps: LampReadback | None = None   # the final read-back after the last switch-off (None: a run without devices)
 
     def overhead_median(self) -> float | None:
         """Median acquisition overhead per captured lamp, s (None if nothing was captured)."""
@@ -173,18 +176,21 @@ class _Run:
             self._finish(done())
             return self.result
         except AcquisitionAborted as exc:
-            self._stopped(exc, "acquisition_aborted", Stage.ABORTED)
+            exc.lamps = self._stopped(exc, "acquisition_aborted", Stage.ABORTED)
             raise
-        except KeyboardInterrupt as exc:
-            self._stopped(exc, "acquisition_aborted", Stage.ABORTED)
-            raise
+        except KeyboardInterrupt as exc:   # Ctrl-C, and SIGTERM / SIGHUP where the caller raises them as Interrupted
+            stop = exc if isinstance(exc, Interrupted) else Interrupted(signal.SIGINT)
+            stop.lamps = self._stopped(stop, "acquisition_aborted", Stage.ABORTED)
+            if stop is exc:
+                raise
+            raise stop from exc
         except DeviceError as exc:
             err = device_failure(exc, self.step)
-            self._stopped(err, "acquisition_failed", Stage.FAILED)
+            err.lamps = self._stopped(err, "acquisition_failed", Stage.FAILED)
             raise err from exc
         except ImageRejected as exc:
             err = AcquisitionError(self.dig.device, f"{self.step}: check image", str(exc))
-            self._stopped(err, "acquisition_failed", Stage.FAILED)
+            err.lamps = self._stopped(err, "acquisition_failed", Stage.FAILED)
             raise err from exc
         except BaseException as exc:
             self._stopped(exc, "acquisition_failed", Stage.FAILED)
@@ -322,15 +328,19 @@ class _Run:
                                    [(p, *mapping[p], p == lamp, states[p]) for p in wrong])
 
     def _finish(self, message: str) -> None:
-        """Every lamp off (verified), the closing log line and event."""
+        """Every lamp off and read back (LampsNotOff if one still reads on), the closing log line and event."""
         self.step = "finish"
         if self.bank is not None:
-            self.bank.all_off()
+            lamps = self.bank.shut_off()
+            if not lamps.all_off:
+                raise LampsNotOff(self.bank.device, "all off", lamps)
+            self.result.lamps = lamps
         self.result.seconds = time.perf_counter() - self.t0
         median = self.result.overhead_median()
         self.session.log("acquisition_finished", captured=self.result.captured, reused=self.result.reused,
                          seconds=round(self.result.seconds, 3),
-                         overhead_s_median=None if median is None else round(median, 4))
+                         overhead_s_median=None if median is None else round(median, 4),
+                         **_lamps_field(self.result.lamps))
         self._emit(Stage.DONE, message)
 
     # --------------------------------------------------------------- helpers
@@ -370,23 +380,37 @@ class _Run:
         self.sink(AcquisitionEvent(stage, message, self.k if k is None else k, self.n, lamp, percent,
                                    time.perf_counter() - self.t0))
 
-    def _stopped(self, exc: BaseException, event: str, stage: Stage) -> None:
-        """Failure path: lamps off (best effort), the log line, the final event; never raises."""
-        try:
-            if self.bank is not None:
-                self.bank.all_off()
-        except BaseException as off:  # the bank's own emergency-off already ran; report and go on
-            log.error("%s: all off after %s failed: %s", self.bank.device, type(exc).__name__, off)
-        detail = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else str(exc) or type(exc).__name__
+    def _stopped(self, exc: BaseException, event: str, stage: Stage) -> LampReadback | None:
+        """Failure path: every lamp off and read back (the bank's shut_off never raises), the log line with the
+        read-back, the final event; returns the read-back (None for a run without devices)."""
+        lamps = self.bank.shut_off() if self.bank is not None else None
+        detail = _stop_detail(exc)
+        if lamps is not None and not lamps.all_off:
+            detail = f"{detail}; {lamps.summary()}"
         try:
             self.session.log(event, step=self.step, error=detail, kind=type(exc).__name__,
-                             device=getattr(exc, "device", None))
+                             device=getattr(exc, "device", None), **_lamps_field(lamps))
         except Exception as log_exc:
             log.error("could not log %s: %s", event, log_exc)
         try:
             self._emit(stage, detail)
         except Exception as sink_exc:
             log.error("event sink failed on %s: %s", stage, sink_exc)
+        return lamps
+
+
+def _stop_detail(exc: BaseException) -> str:
+    """What stopped a run, for the log and the final event."""
+    if isinstance(exc, Interrupted) and exc.signum != signal.SIGINT:
+        return f"interrupted ({exc.signal_name})"
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted (Ctrl-C)"
+    return str(exc) or type(exc).__name__
+
+
+def _lamps_field(lamps: LampReadback | None) -> dict[str, dict]:
+    """The closing log line's `lamps_read_back` (known, on, error); nothing for a run without devices."""
+    return {} if lamps is None else {"lamps_read_back": lamps.to_log()}
 
 
 class _SessionLogHandler(logging.Handler):

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from drivers.config import LampBankConfig, build_profile
-from drivers.errors import ConfigError, DeviceFault, Disconnected, ReadbackMismatch
+from drivers.errors import ConfigError, DeviceFault, Disconnected, LampsNotOff, ReadbackMismatch
 from drivers.lamp_bank import LampBank
 from sim.lab import SimLab
 from sim.relay_board import Trigger
@@ -65,8 +65,9 @@ def test_stuck_on_relay_is_detected_by_read_back(lab: SimLab, bank: LampBank) ->
     assert (e.lamp, e.unit, e.coil, e.expected, e.actual) == (7, 1, 7, False, True)
     assert "lamp 7 (unit 1 coil 7) reads on" in str(e) and e.step == "set only lamps [1]"
     assert lab.lamp_state.lamps_on() == {7}  # everything else was switched off
-    with pytest.raises(ReadbackMismatch):
+    with pytest.raises(LampsNotOff) as closing:
         bank.close()  # close() cannot pretend the welded relay is off
+    assert closing.value.lamps.known and closing.value.lamps.lamps_on == (7,)
     lab.relay_board.stick(7, None)
 
 
