@@ -264,7 +264,7 @@ class LampBank(ClosesOnExit):
                 try:
                     self._transport.connect("final off: reconnect")
                 except DeviceError as exc:
-                    return LampReadback.unknown(self.device, "; ".join([*failures, exc.detail]))
+                    return LampReadback.unknown(self.device, _failures([*failures, exc.detail]))
             lost = False
             for unit in self._units:
                 for start, lamps in self._runs(unit):
@@ -282,11 +282,11 @@ class LampBank(ClosesOnExit):
             except DeviceError as exc:
                 failures.append(f"read-back: {exc.detail}")
                 if fresh or not isinstance(exc, LINK_LOST):
-                    return LampReadback.unknown(self.device, "; ".join(failures))
+                    return LampReadback.unknown(self.device, _failures(failures))
                 continue
             lamps_on = tuple(lamp for lamp, on in enumerate(states) if on)
             if not (lamps_on and lost and not fresh):
-                return LampReadback(self.device, True, lamps_on, "; ".join(failures))
+                return LampReadback(self.device, True, lamps_on, _failures(failures))
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _best_effort_off(self, step: str, cause: BaseException | None) -> None:
@@ -346,6 +346,14 @@ class LampBank(ClosesOnExit):
                     self.off(lamp)
                 except DeviceError as exc:
                     log.error("%s: watchdog could not switch lamp %d off: %s", self.device, lamp, exc)
+
+
+def _failures(failures: list[str]) -> str:
+    """The first failure of a final switch-off and how many more there were ('' if none)."""
+    if not failures:
+        return ""
+    more = len(failures) - 1
+    return failures[0] + (f" (and {more} more failed request{'s' if more > 1 else ''})" if more else "")
 
 
 def _watchdog_loop(ref: weakref.ref[LampBank], stop: threading.Event, period: float) -> None:

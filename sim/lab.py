@@ -6,7 +6,6 @@ import argparse
 import logging
 import shutil
 import sys
-import tempfile
 import time
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from sim.digitizer_device import DigitizerDevice, DigitizerFaults, RenderRange, RenderTexture
+from sim.drop_folder import make_drop_folder
 from sim.relay_board import LampState, RelayBoard, RelayFaults, Trigger, check_bind
 
 log = logging.getLogger(__name__)
@@ -205,7 +205,7 @@ class SimLab:
             check_bind(cfg.host, cfg.allow_non_loopback)
         self.lamp_state = LampState(cfg.mapping, cfg.board_coils)
         self._own_drop = not cfg.drop_folder
-        self.drop_folder = Path(tempfile.mkdtemp(prefix="refscan-drop-")) if self._own_drop else Path(cfg.drop_folder)
+        self.drop_folder = make_drop_folder() if self._own_drop else Path(cfg.drop_folder)
         self.relay_board = RelayBoard(
             self.lamp_state, transport=cfg.modbus_transport, host=cfg.host, port=cfg.port, baudrate=cfg.baudrate,
             faults=cfg.relay_faults, allow_non_loopback=cfg.allow_non_loopback,

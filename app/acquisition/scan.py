@@ -15,6 +15,7 @@ from types import MappingProxyType
 from typing import Any
 
 from app.acquisition.devices import LabSpec, connect_devices, load_lab, open_lab
+from app.acquisition.errors import AcquisitionError, Interrupted
 from app.acquisition.events import EventSink
 from app.acquisition.planning import load_planner_config
 from app.acquisition.run import AcquisitionResult, acquire
@@ -150,16 +151,24 @@ def _check_held_out(lamps: tuple[int, ...], rig: RigConfig) -> tuple[int, ...]:
 
 def run(setup: ScanSetup, events: EventSink | None = None, abort: threading.Event | None = None,
         **sim_overrides: Any) -> tuple[Session, AcquisitionResult]:
-    """Start the lab, connect, create or reopen the session, and acquire it; every lamp is off afterwards."""
+    """Start the lab, connect, create or reopen the session, and acquire it; every lamp is switched off and read back
+    on every exit. The last read-back (the devices' close) is the result's `lamps`, or the `lamps` of the
+    AcquisitionError / Interrupted that leaves (None only when the lamp bank was never reached)."""
     turntable = SimTurntable(setup.scene, setup.rig, setup.options) if setup.options and setup.scene else None
     with open_lab(setup.lab, turntable, **sim_overrides) as lab_config:
-        with connect_devices(lab_config) as devices:
-            session = setup.session or _create(setup)
-            if turntable is not None and not (session.path / TRUTH).is_file():
-                session.write_truth(*turntable.truth())
-            meta = _render_table(setup.options) if setup.options else {}
-            result = acquire(session, devices, setup.lab.acquisition, planner=setup.planner, events=events,
-                             abort=abort, capture_meta=meta)
+        devices = connect_devices(lab_config)
+        try:
+            with devices:
+                session = setup.session or _create(setup)
+                if turntable is not None and not (session.path / TRUTH).is_file():
+                    session.write_truth(*turntable.truth())
+                meta = _render_table(setup.options) if setup.options else {}
+                result = acquire(session, devices, setup.lab.acquisition, planner=setup.planner, events=events,
+                                 abort=abort, capture_meta=meta)
+        except (AcquisitionError, Interrupted) as exc:
+            exc.lamps = devices.lamps or exc.lamps
+            raise
+    result.lamps = devices.lamps or result.lamps
     return session, result
 
 

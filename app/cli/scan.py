@@ -9,10 +9,12 @@ from typing import TextIO
 
 from app.acquisition import scan
 from app.acquisition.devices import load_lab, run_sim_lab
+from app.acquisition.errors import Interrupted, LampReadback
 from app.acquisition.events import AcquisitionEvent, Stage
 from app.acquisition.run import AcquisitionError
 from app.acquisition.turntable import SimTurntable
 from app.cli.progress import ProgressBar
+from app.cli.signals import interrupts
 from app.configs import configs_dir, rig_for
 from sim.scenes import SCENE_NAMES
 
@@ -102,13 +104,28 @@ def cmd_scan(a: argparse.Namespace) -> int:
         held_out=lamp_list(a.held_out) if a.held_out is not None else None, planner_config=a.config)
     setup = scan.prepare(request)
     try:
-        session, result = scan.run(setup, ProgressView())
+        with interrupts():
+            session, result = scan.run(setup, ProgressView())
     except AcquisitionError as exc:
         print(f"refscan: scan failed: {exc}", file=sys.stderr)
-        print(f"refscan: all lamps are off; continue with: refscan scan --resume {setup.out}", file=sys.stderr)
+        _report_lamps(exc.lamps, setup.out)
         return EXIT_DEVICE
+    except Interrupted as exc:
+        print(f"refscan: scan interrupted ({exc.signal_name})", file=sys.stderr)
+        _report_lamps(exc.lamps, setup.out)
+        return exc.exit_code
     print(scan.format_summary(session, result))
+    _report_lamps(result.lamps, None)
     return 0
+
+
+def _report_lamps(lamps: LampReadback | None, resume: Path | None) -> None:
+    """What the final read-back of the lamp bank found, on stderr (then how to continue, if it stopped)."""
+    if lamps is None:
+        lamps = LampReadback.unknown("the lamp bank", "it was not reached")
+    print(f"refscan: {lamps.summary()}", file=sys.stderr)
+    if resume is not None:
+        print(f"refscan: continue with: refscan scan --resume {resume}", file=sys.stderr)
 
 
 def cmd_sim_lab(a: argparse.Namespace) -> int:
