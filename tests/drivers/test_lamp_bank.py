@@ -282,3 +282,73 @@ def test_lamp_bank_over_rtu_on_a_pty_pair(make_sim_config, make_lab_config) -> N
 def test_dataclass_config_is_frozen(lab_config) -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         lab_config.lamp_bank.port = 1  # type: ignore[misc]
+
+
+# ------------------------------------------------------------------ the final switch-off and read-back (shut_off)
+
+
+def test_shut_off_switches_every_lamp_off_and_reads_them_back(
+    lab: SimLab, bank: LampBank, wire_lamps: Callable[[], list[int]]
+) -> None:
+    bank.set_only([4, 44])
+    readback = bank.shut_off()
+    assert readback.all_off and readback.known and readback.error == "" and wire_lamps() == []
+    assert bank.readback is readback
+
+
+def test_shut_off_names_a_welded_lamp_as_still_on(
+    lab: SimLab, bank: LampBank, wire_lamps: Callable[[], list[int]]
+) -> None:
+    bank.set_only([8, 40])
+    lab.relay_board.stick(40, True)
+    readback = bank.shut_off()
+    assert readback.known and readback.lamps_on == (40,) == tuple(wire_lamps())
+    assert "LAMPS STILL ON: lamp 40" in readback.summary() and "cut the lamp power" in readback.summary()
+    lab.relay_board.stick(40, None)
+
+
+def test_shut_off_with_every_write_refused_names_the_lamp_left_on(
+    lab: SimLab, bank: LampBank, wire_lamps: Callable[[], list[int]]
+) -> None:
+    bank.on(12)
+    lab.relay_board.faults.exception = Trigger(times=-1, match="write")
+    readback = bank.shut_off()
+    assert readback.lamps_on == (12,) == tuple(wire_lamps()) and "exception 4" in readback.error
+    lab.relay_board.faults.exception = Trigger()
+
+
+def test_shut_off_takes_one_fresh_connection_after_the_link_dropped(
+    lab: SimLab, bank: LampBank, wire_lamps: Callable[[], list[int]]
+) -> None:
+    bank.on(3)  # unit 1; every try of unit 1's first switch-off write loses the connection
+    lab.relay_board.faults.drop_connection = Trigger(times=bank.config.retries + 1, match="write")
+    readback = bank.shut_off()
+    assert readback.all_off and wire_lamps() == [] and "lost" in readback.error
+
+
+def test_shut_off_of_a_board_that_never_answers_says_the_state_is_unknown(lab: SimLab, bank: LampBank) -> None:
+    bank.on(30)
+    lab.relay_board.faults.drop_reply = Trigger(times=-1)
+    readback = bank.shut_off()
+    assert not readback.known and not readback.all_off and "no valid reply" in readback.error
+    assert readback.summary().startswith("lamp state unknown: lamp bank (tcp 127.0.0.1:")
+    lab.relay_board.faults.drop_reply = Trigger()
+
+
+def test_close_of_a_board_that_is_gone_raises_lamp_state_unknown(lab: SimLab, lab_config) -> None:
+    bank = LampBank(lab_config.lamp_bank).connect()
+    bank.on(2)
+    lab.relay_board.stop()
+    with pytest.raises(LampsNotOff) as err:
+        bank.close()
+    readback = err.value.lamps
+    assert not readback.known and f"127.0.0.1:{lab.modbus_address[1]}" in readback.error
+    assert "lamp state unknown" in str(err.value) and not bank.connected
+
+
+def test_failed_connect_carries_the_read_back_of_its_switch_off(make_sim_config, make_lab_config) -> None:
+    config = make_sim_config()
+    config.relay_faults.stuck_on = {17}
+    with SimLab(config) as lab, pytest.raises(ReadbackMismatch) as err:
+        LampBank(make_lab_config(lab).lamp_bank).connect()
+    assert err.value.lamps is not None and err.value.lamps.lamps_on == (17,)
