@@ -13,6 +13,7 @@ import pytest
 from labkit import lamps_on_the_wire, quick_lab_config, quick_sim_config
 
 from app.acquisition.devices import LabDevices, connect_devices
+from app.acquisition.errors import Interrupted
 from app.acquisition.events import AcquisitionEvent, Stage
 from app.acquisition.run import (
     AcquisitionAborted,
@@ -415,3 +416,94 @@ def test_connect_devices_raises_a_stuck_relay_as_an_acquisition_error(tmp_path: 
         connect_devices(quick_lab_config(lab))
     assert err.value.device.startswith("lamp bank") and err.value.step == "connect: connect: all off"
     assert "lamp 17 (unit 1 coil 17) reads on" in err.value.detail
+
+
+# ------------------------------------------------------------------ the final read-back on every exit path
+# After each case the coils are read by the test's own Modbus client (labkit.lamps_on_the_wire), never the driver's.
+
+LASTING = {  # faults from the 2nd lamp's switch-off on, lasting: the lamp being captured cannot be switched off
+    "connection dropped on every write": _relay("drop_connection", times=-1, after=6, match="write"),
+    "modbus exception on every write": _relay("exception", times=-1, after=6, match="write"),
+}
+
+
+def test_finished_run_reads_every_lamp_back_off_into_the_result_and_the_log(bench: Bench) -> None:
+    result = bench.acquire()
+    assert result.lamps is not None and result.lamps.all_off and lamps_on_the_wire(bench.lab) == []
+    assert bench.session.read_log()[-1]["lamps_read_back"] == {"known": True, "on": [], "error": ""}
+
+
+@pytest.mark.parametrize(("inject", "device"), FAILED.values(), ids=FAILED.keys())
+def test_failed_run_carries_a_read_back_that_matches_the_wire(
+        make_bench: Callable[..., Bench], inject: Callable[[SimLab], None], device: str) -> None:
+    bench = make_bench()
+    bench.lab.digitizer.faults.file_delay = 3.0
+    inject(bench.lab)
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire()
+    assert err.value.lamps is not None and err.value.lamps.all_off and lamps_on_the_wire(bench.lab) == []
+
+
+@pytest.mark.parametrize("name", LASTING)
+def test_lasting_modbus_fault_mid_capture_names_the_lamp_left_on(make_bench: Callable[..., Bench], name: str) -> None:
+    bench = make_bench()
+    LASTING[name](bench.lab)
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire()
+    on = lamps_on_the_wire(bench.lab)
+    assert on == [bench.session.plan[1]]  # the fault really left the lamp being captured lit
+    assert err.value.lamps.known and err.value.lamps.lamps_on == tuple(on)
+    last = bench.session.read_log()[-1]
+    assert last["event"] == "acquisition_failed" and last["lamps_read_back"]["on"] == on
+    assert f"LAMPS STILL ON: lamp {on[0]} " in last["error"]
+    bench.lab.relay_board.faults.drop_connection = bench.lab.relay_board.faults.exception = Trigger()
+
+
+def test_welded_relay_is_named_by_the_final_read_back(bench: Bench) -> None:
+    def weld(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.k == 1 and event.message.endswith("stored"):
+            bench.lab.relay_board.stick(40, True)
+
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire(events=weld)
+    assert err.value.lamps.lamps_on == (40,) == tuple(lamps_on_the_wire(bench.lab))
+    bench.lab.relay_board.stick(40, None)
+
+
+def test_relay_stuck_on_at_connect_is_named_by_the_read_back_of_the_failed_connect(tmp_path: Path) -> None:
+    config = quick_sim_config(tmp_path)
+    config.relay_faults.stuck_on = {17}
+    with SimLab(config) as lab:
+        with pytest.raises(AcquisitionError) as err:
+            connect_devices(quick_lab_config(lab))
+        assert err.value.lamps.lamps_on == (17,) == tuple(lamps_on_the_wire(lab))
+
+
+def test_board_that_stops_answering_mid_capture_leaves_the_lamp_state_unknown(
+        make_bench: Callable[..., Bench]) -> None:
+    bench = make_bench()
+    bench.lab.relay_board.faults.drop_reply = Trigger(times=-1, after=8)
+    with pytest.raises(AcquisitionError) as err:
+        bench.acquire()
+    assert not err.value.lamps.known and "no valid reply" in err.value.lamps.error
+    assert bench.session.read_log()[-1]["lamps_read_back"]["known"] is False
+    bench.lab.relay_board.faults.drop_reply = Trigger()
+
+
+def test_ctrl_c_is_raised_as_interrupted_with_an_all_off_read_back(bench: Bench) -> None:
+    def interrupt(event: AcquisitionEvent) -> None:
+        if event.stage == Stage.CAPTURE and event.percent == 50:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted) as err:
+        bench.acquire(events=interrupt)
+    assert err.value.signal_name == "SIGINT" and err.value.lamps.all_off and lamps_on_the_wire(bench.lab) == []
+
+
+def test_close_that_finds_a_lamp_still_on_is_an_error_naming_it(bench: Bench) -> None:
+    bench.acquire()
+    bench.lab.relay_board.stick(22, True)
+    with pytest.raises(AcquisitionError) as err:
+        bench.devices.close()
+    assert err.value.step == "close: close" and err.value.lamps.lamps_on == (22,) == tuple(lamps_on_the_wire(bench.lab))
+    bench.lab.relay_board.stick(22, None)
