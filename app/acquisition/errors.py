@@ -11,7 +11,9 @@ import signal
 from collections.abc import Iterator
 
 from drivers.errors import DeviceError
-from drivers.lamp_readback import LampReadback
+from drivers.lamp_readback import ALL_OFF, LampReadback
+
+LAMPS_ALL_OFF = ALL_OFF  # what a read-back with every coil off says (LampReadback.summary), for the CLI and the GUI
 
 
 class AcquisitionError(RuntimeError):

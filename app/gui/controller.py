@@ -18,6 +18,7 @@ import numpy as np
 from PySide6.QtCore import QObject
 from PySide6.QtGui import QImage
 
+from app.acquisition.errors import LAMPS_ALL_OFF, LampReadback
 from app.acquisition.events import AcquisitionEvent, Stage
 from app.acquisition.planning import PlanOutcome, load_planner_config, log_fields, plan_session, replan, with_choices
 from app.acquisition.scan import format_summary
@@ -185,7 +186,8 @@ class Controller(QObject):
             return
         self.link = link
         self._show_rows(rows)
-        self.notice(f"connected: {link.devices.digitizer.device}, {link.devices.lamp_bank.device}; all lamps off")
+        self.notice(f"connected: {link.devices.digitizer.device}, {link.devices.lamp_bank.device}; "
+                    f"{LAMPS_ALL_OFF}")
 
     def _show_rows(self, rows: list) -> None:
         """The device table with a one-line summary."""
@@ -207,7 +209,7 @@ class Controller(QObject):
         if link is None:
             return
         self._start("disconnect", lambda r, a: link.close(), exclusive=True,
-                    done=lambda _r: (self.v.devices.clear_rows(), self.notice("disconnected; all lamps off")))
+                    done=lambda lamps: (self.v.devices.clear_rows(), self._lamps_notice("disconnected", lamps)))
 
     def all_off_abort(self) -> None:
         """The big button: abort every task, switch every lamp off and read the coils back."""
@@ -217,12 +219,15 @@ class Controller(QObject):
             self.notice("abort: every task asked to stop (no lab connected)")
             return
 
-        def work(report: Report, abort: threading.Event) -> list[int]:
-            link.all_off()
-            return link.lamps_on()
+        self._start("all lamps off", lambda r, a: link.all_off(), done=lambda lamps: self._lamps_notice("abort", lamps))
 
-        self._start("all lamps off", work, done=lambda on: self.notice(
-            "abort: all lamps off (read back: " + ("none on)" if not on else f"STILL ON: {on})")))
+    def _lamps_notice(self, what: str, lamps: LampReadback | None) -> None:
+        """What the final read-back of the lamps found: a notice when all read back off, else an error."""
+        text = f"{what}; {(lamps or LampReadback.unknown('the lamp bank', 'no read-back was made')).summary()}"
+        if lamps is not None and lamps.all_off:
+            self.notice(text)
+        else:
+            self.error(text)
 
     # ------------------------------------------------------------ session
 
@@ -470,9 +475,10 @@ class Controller(QObject):
         self.refresh_devices()
 
     def _device_failed(self, message: str) -> None:
-        """A device task failed or was aborted: lamps are off; show why and where the session stands."""
-        if "aborted" in message:
-            self.notice(f"{message}; all lamps off; Capture resumes where it stopped")
+        """A device task failed or was aborted: show why, what the lamps read back (workers.readable ends the
+        message with it), and where the session stands; only an abort with every lamp read back off is a notice."""
+        if "aborted" in message and message.endswith(LAMPS_ALL_OFF):
+            self.notice(f"{message}; Capture resumes where it stopped")
         else:
             self.error(message)
         self.reload()

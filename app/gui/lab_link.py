@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from app.acquisition.devices import LabDevices, LabSpec, connect_devices, load_lab, open_lab
-from app.acquisition.errors import device_errors
+from app.acquisition.errors import LampReadback, device_errors
 from app.acquisition.scan import RENDER_DEFAULTS
 from app.acquisition.simulate import SimOptions
 from app.acquisition.turntable import SimTurntable
@@ -122,10 +122,9 @@ class LabLink:
         with device_errors("read back the lamps"):
             return [p for p, on in enumerate(self.devices.lamp_bank.read_states()) if on]
 
-    def all_off(self) -> None:
-        """Every lamp off, verified by read-back."""
-        with device_errors("all lamps off"):
-            self.devices.lamp_bank.all_off()
+    def all_off(self) -> LampReadback:
+        """Every lamp off and every coil read back (one fresh connection if the link dropped); never raises."""
+        return self.devices.lamp_bank.shut_off()
 
     def rows(self) -> list[DeviceRow]:
         """Identity and live state of each device (queries both over their links)."""
@@ -147,7 +146,9 @@ class LabLink:
                                   "running in this process"))
         return rows
 
-    def close(self) -> None:
-        """All lamps off, links closed, the simulated lab stopped."""
+    def close(self) -> LampReadback | None:
+        """All lamps off and read back, links closed, the simulated lab stopped; the final read-back (an
+        AcquisitionError carrying it if a lamp still reads on or the bank could not be read)."""
         with device_errors("disconnect"):
             self._stack.close()
+        return self.devices.lamps

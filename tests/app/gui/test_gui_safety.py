@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from labkit import lamps_on_the_wire
 from PySide6.QtCore import Qt
 
 from app.session.store import Session
+from sim.relay_board import Trigger
 
 SIZE = 32
 SLOW = {"scan_seconds": 0.3, "progress_steps": 3}
@@ -51,7 +53,7 @@ def test_abort_button_mid_capture_leaves_every_coil_off(qtbot, make_lab, make_wi
     s = Session.open(tmp_path / "s")
     assert 2 <= len(s.captured_lamps()) < len(s.plan)
     assert "aborted" in w.views.capture.log_view.toPlainText()
-    assert "all lamps off" in w.views.messages.text                 # the last of the abort's two notices
+    assert "all lamps read back off" in w.views.messages.text       # the last of the abort's two notices
     assert any(r["event"] == "acquisition_aborted" for r in s.read_log())
     assert w.views.capture.capture_button.isEnabled()               # Capture resumes from here
 
@@ -90,3 +92,33 @@ def test_stuck_relay_at_connect_is_shown_and_nothing_stays_connected(qtbot, make
     assert "lamp bank" in text and "lamp 7" in text and "reads on" in text, text
     assert w.controller.link is None
     assert w.views.devices.connect_button.isEnabled()
+
+
+def test_relay_welding_on_mid_capture_is_shown_naming_the_lamp_still_on(qtbot, external_lab, make_window, idle,
+                                                                       tmp_path):
+    lab, lab_toml = external_lab
+    w = make_window(lab_toml)
+    start_capture(qtbot, w, idle, tmp_path / "s")
+    qtbot.waitUntil(lambda: w.views.capture.thumbs.count() >= 1, timeout=30000)
+    lab.relay_board.stick(40, True)
+    idle(w)
+    text = w.views.messages.text
+    assert lamps_on_the_wire(lab) == [40]                            # the test's own Modbus client
+    assert w.views.messages.kind == "error" and "LAMPS STILL ON: lamp 40 read back on" in text, text
+    assert "cut the lamp power" in text and "read back off" not in text
+    lab.relay_board.stick(40, None)
+
+
+def test_modbus_refusing_every_write_while_a_lamp_is_lit_is_shown_naming_it(qtbot, external_lab, make_window, idle,
+                                                                           tmp_path):
+    lab, lab_toml = external_lab
+    w = make_window(lab_toml)
+    start_capture(qtbot, w, idle, tmp_path / "s")
+    qtbot.waitUntil(lambda: bool(lab.lamp_state.lamps_on()), timeout=30000)
+    lab.relay_board.faults.exception = Trigger(times=-1, match="write")
+    idle(w)
+    on = lamps_on_the_wire(lab)
+    text = w.views.messages.text
+    assert len(on) == 1 and w.views.messages.kind == "error"
+    assert f"LAMPS STILL ON: lamp {on[0]} read back on" in text, text
+    lab.relay_board.faults.exception = Trigger()
