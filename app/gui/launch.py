@@ -110,10 +110,9 @@ def run(session: str | None = None, lab: str | None = None, shot: str | None = N
 
 
 def close_on_signals(window) -> None:
-    """Ctrl-C and SIGTERM close the window as its close button does (abort, all lamps off, lab closed)."""
-
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    """Ctrl-C, SIGTERM and SIGHUP close the window as its close button does (abort, all lamps off and read back, lab
+    closed)."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: window.close())
     timer = QTimer(window)
     timer.timeout.connect(lambda: None)      # lets Python run its signal handlers while Qt waits
