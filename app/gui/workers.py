@@ -11,7 +11,7 @@ from typing import Any
 
 from PySide6.QtCore import QCoreApplication, QEventLoop, QObject, QRunnable, QThreadPool, Signal, Slot
 
-from app.acquisition.errors import AcquisitionError, LampReadback
+from app.acquisition.errors import AcquisitionError
 
 log = logging.getLogger(__name__)
 
@@ -25,14 +25,13 @@ class Aborted(Exception):
 
 def readable(exc: BaseException) -> str:
     """A one-line message for the operator: acquisition, value and OS errors as they are, others typed; an
-    acquisition error ends with what the final read-back of the lamps found (app.acquisition.errors.LampReadback)."""
+    acquisition error that carries the final read-back of the lamps ends with what it found (LampReadback)."""
     text = " ".join(str(exc).split())
     if isinstance(exc, Aborted):
         return text or "aborted by the operator"
-    if isinstance(exc, AcquisitionError):
-        lamps = exc.lamps or LampReadback.unknown("the lamp bank", "no read-back was made")
-        return f"{text or type(exc).__name__}; {lamps.summary()}"
-    if isinstance(exc, (ValueError, OSError)) and text:
+    if isinstance(exc, AcquisitionError) and exc.lamps is not None:
+        return f"{text}; {exc.lamps.summary()}"
+    if isinstance(exc, (AcquisitionError, ValueError, OSError)) and text:
         return text
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.acquisition.errors import AcquisitionError
+from app.acquisition.errors import AcquisitionError, LampReadback
 from app.gui.figures import iteration_series
 from app.gui.imaging import auto_exposure, tone_map
 from app.gui.steps import next_step, session_steps
@@ -46,6 +46,16 @@ def test_errors_read_as_one_line_naming_the_device():
     assert readable(exc) == "digitizer (/dev/pts/3): texture scan: error 50: SCAN hardware fault"
     assert readable(KeyError("x")) == "KeyError: 'x'"
     assert readable(Aborted()) == "aborted by the operator"
+
+
+def test_an_error_with_a_lamp_read_back_ends_with_what_it_found():
+    on = AcquisitionError("lamp bank (tcp 127.0.0.1:502)", "capture lamp 5 (1 of 4): all off", "error 4",
+                          lamps=LampReadback("lamp bank (tcp 127.0.0.1:502)", True, (5,)))
+    off = AcquisitionError("digitizer (/dev/pts/3)", "texture scan", "error 50",
+                           lamps=LampReadback("lamp bank (tcp 127.0.0.1:502)", True))
+    assert readable(on).startswith("lamp bank (tcp 127.0.0.1:502): capture lamp 5 (1 of 4): all off: error 4; "
+                                   "LAMPS STILL ON: lamp 5 read back on")
+    assert readable(off) == "digitizer (/dev/pts/3): texture scan: error 50; all lamps read back off"
 
 
 def test_tone_mapping_is_clipped_srgb_and_nan_is_black():
