@@ -24,10 +24,13 @@ class Aborted(Exception):
 
 
 def readable(exc: BaseException) -> str:
-    """A one-line message for the operator: acquisition, value and OS errors as they are, others typed."""
+    """A one-line message for the operator: acquisition, value and OS errors as they are, others typed; an
+    acquisition error that carries the final read-back of the lamps ends with what it found (LampReadback)."""
     text = " ".join(str(exc).split())
     if isinstance(exc, Aborted):
         return text or "aborted by the operator"
+    if isinstance(exc, AcquisitionError) and exc.lamps is not None:
+        return f"{text}; {exc.lamps.summary()}"
     if isinstance(exc, (AcquisitionError, ValueError, OSError)) and text:
         return text
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
