@@ -51,8 +51,8 @@ class Snapshot:
 
 
 def open_session(path: str | Path) -> Session:
-    """A session, with or without its range scan yet."""
-    return Session.open(path, require_range=False)
+    """A session, with or without its range scan yet; a damaged capture is not done (captured again), as on resume."""
+    return Session.open(path, require_range=False, damaged_ok=True)
 
 
 def thumb(session: Session, lamp: int) -> Thumb:
@@ -63,7 +63,7 @@ def thumb(session: Session, lamp: int) -> Thumb:
 
 def _last_captures(session: Session) -> list[int]:
     """The captured lamps in capture order (manifest time stamps), newest last."""
-    lamps = session.captured_lamps()
+    lamps = [p for p in session.captured_lamps() if p not in session.damaged_captures()]
     return sorted(lamps, key=lambda p: (session.capture_entry(p) or {}).get("captured", ""))[-THUMBS:]
 
 

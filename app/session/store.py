@@ -506,7 +506,7 @@ class Session:
     def info(self) -> dict:
         """A summary: object, times, versions, image size, lamps planned/captured/pending, truth, results."""
         s = self._data["session"]
-        captured = self.captured_lamps()
+        captured = [p for p in self.captured_lamps() if p not in self._damaged]
         return {
             "path": str(self._path),
             "object": s["object"],
@@ -521,6 +521,7 @@ class Session:
             "planned": self.plan,
             "held_out": self.held_out,
             "captured": captured,
+            "damaged": sorted(self._damaged),         # listed but damaged (open(damaged_ok=True) found them)
             "missing": [p for p in self.plan if p not in captured],
             "truth": (self._path / TRUTH).is_file(),
             "results": self.results_methods(),

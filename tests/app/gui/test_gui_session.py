@@ -113,3 +113,27 @@ def test_the_stages_of_a_run_stay_listed_after_it_ends(qtbot, make_window, idle,
     stages = w.views.estimate.stages
     lines = [stages.item(i).text().split(maxsplit=1)[1] for i in range(stages.count())]
     assert lines[:2] == ["observation geometry", "method local"] and lines[-1].startswith("done in "), lines
+
+
+def test_a_damaged_capture_opens_as_not_done_and_the_capture_button_takes_it_again(qtbot, make_lab, make_window,
+                                                                                   idle, tmp_path):
+    w = make_window(make_lab())
+    connect(qtbot, w, idle)
+    new_session(qtbot, w, idle, tmp_path / "s")
+    click(qtbot, w.views.capture.capture_button)           # range scan, plan and every capture
+    idle(w)
+    s = Session.open(tmp_path / "s", verify=True)
+    lamp = s.captured_lamps()[0]
+    file = tmp_path / "s" / s.capture_entry(lamp)["file"]
+    data = bytearray(file.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    file.write_bytes(bytes(data))
+
+    w.controller.open_session(tmp_path / "s")
+    idle(w)
+    assert not w.views.session.step_done("captures"), w.views.messages.text
+    click(qtbot, w.views.capture.capture_button)
+    idle(w)
+    assert Session.open(tmp_path / "s", verify=True).pending_lamps() == []
+    assert [p.name.split(".damaged-")[0] for p in file.parent.glob("*.damaged-*")] == [file.name]
+    assert w.views.session.step_done("captures") and w.views.messages.kind != "error", w.views.messages.text
