@@ -27,7 +27,7 @@ RIG, ESTIMATION, LAB = "rig", "estimation", "lab"
 TABLES: dict[str, tuple[str, ...]] = {
     RIG: RIG_TABLES,
     ESTIMATION: ("planner", "local", "radiosity", "photon"),
-    LAB: ("digitizer", "lamp_bank", "sim", "acquisition"),
+    LAB: ("digitizer", "lamp_bank", "sim", "acquisition", "cluster"),
 }
 
 

@@ -5,19 +5,40 @@ estimation config as a dict, the variant) and writes its results back into the s
 (app/session/publish.py: atomically per method), so every worker must see the sessions at the same paths (a
 shared filesystem; docs/reestimate.md). A task never raises: a failed session comes back as a summary with
 its error, and the others go on.
+
+On a Dask cluster the task answers with JSON text (reestimate_task) that the client reads as msgpack data only
+(app/quality/data_client.py), checks against its schema and against the session on disk
+(app/quality/reestimate_check.py) before it reports "ok"; it connects only as app/quality/cluster_access.py allows
+(mutual TLS, or a scheduler on loopback).
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from app.methods.pipeline import estimate_session, estimation_config_from_dict, with_variant
+from app.quality.cluster_access import cluster_access
+from app.quality.cluster_config import ClusterConfig
+from app.quality.reestimate_check import (
+    Fingerprint,
+    SummaryError,
+    fingerprint,
+    parse_summary,
+    report_path,
+    snapshot,
+    written_by_batch,
+)
 from app.session.store import Session
+
+
+class ClusterTaskError(RuntimeError):
+    """A cluster task erred, was cancelled or was lost: no summary came back."""
 
 
 def reestimate_one(session: str, methods: Sequence[str], config: dict, variant: str | None = None,
@@ -62,32 +83,70 @@ def run_pool(sessions: Sequence[str], methods: Sequence[str], config: dict, vari
     return [done[s] for s in sessions]
 
 
-def run_dask(sessions: Sequence[str], methods: Sequence[str], config: dict, scheduler: str | object,
-             variant: str | None = None, prune: bool = True,
-             progress: Callable[[dict], None] | None = None) -> list[dict]:
-    """Re-estimate the sessions on a Dask distributed cluster (scheduler address, or a Client/LocalCluster)."""
-    from distributed import Client  # lazy: Dask (distributed) only when a cluster is asked for
-    from distributed import as_completed as dask_completed  # lazy: as above
+def reestimate_task(session: str, methods: Sequence[str], config: dict, variant: str | None, prune: bool,
+                    batch: str) -> str:
+    """The cluster task: reestimate_one's summary as JSON text, with the batch and each written report's sha256."""
+    res = {"batch": batch, **reestimate_one(session, methods, config, variant, prune)}
+    if res["ok"]:
+        for m, entry in res["methods"].items():
+            now = fingerprint(report_path(session, m))
+            entry["report_sha256"] = now.sha256 if now else ""
+    return json.dumps(res)
 
-    own = not isinstance(scheduler, Client)
-    client = Client(scheduler, timeout="20s") if own else scheduler
+
+def checked(answer: object, session: str, methods: Sequence[str], batch: str,
+            before: Mapping[str, Fingerprint | None]) -> dict:
+    """The summary of a task's answer once it passed the schema and the on-disk checks; else a FAILED summary."""
     try:
-        batch = uuid.uuid4().hex[:8]
-        futures = {client.submit(reestimate_one, s, list(methods), config, variant, prune, pure=False, retries=0,
-                                 key=f"refscan-reestimate-{batch}-{i}"): s for i, s in enumerate(sessions)}
+        res = parse_summary(answer, session, methods, batch)
+    except SummaryError as e:
+        return failed(session, SummaryError(f"the worker's answer is not a valid summary: {e}"))
+    problem = written_by_batch(session, res, before) if res["ok"] else None
+    return failed(session, SummaryError(problem)) if problem else res
+
+
+def run_dask(sessions: Sequence[str], methods: Sequence[str], config: dict, scheduler: str | object,
+             variant: str | None = None, prune: bool = True, progress: Callable[[dict], None] | None = None, *,
+             cluster: ClusterConfig | None = None) -> list[dict]:
+    """Re-estimate the sessions on a Dask distributed cluster (a scheduler address, or a LocalCluster), connecting
+    only as cluster_access allows under `cluster` (default: no TLS, so a scheduler on loopback only)."""
+    from distributed import as_completed as dask_completed  # lazy: Dask (distributed) only when a cluster is asked for
+
+    from app.quality.data_client import DataOnlyClient  # lazy: it imports Dask (distributed)
+
+    cfg = cluster or ClusterConfig()
+    access = cluster_access(str(getattr(scheduler, "scheduler_address", scheduler)), cfg)
+    batch = uuid.uuid4().hex
+    before = {s: snapshot(s, methods) for s in sessions}
+    client = DataOnlyClient(access.address, security=access.security(), timeout=f"{cfg.connect_timeout}s")
+    try:
+        futures = {client.submit(reestimate_task, s, list(methods), config, variant, prune, batch, pure=False,
+                                 retries=0, key=f"refscan-reestimate-{batch}-{i}"): s for i, s in enumerate(sessions)}
         done: dict[str, dict] = {}
         for fut in dask_completed(list(futures)):
-            try:
-                res = fut.result()
-            except Exception as e:  # the task died on its worker
-                res = failed(futures[fut], e)
-            done[futures[fut]] = res
+            session = futures[fut]
+            res = answer_of(fut, session, methods, batch, before[session])
+            done[session] = res
             if progress:
                 progress(res)
         return [done[s] for s in sessions]
     finally:
-        if own:
-            client.close()
+        client.close()
+
+
+def answer_of(fut: object, session: str, methods: Sequence[str], batch: str,
+              before: Mapping[str, Fingerprint | None]) -> dict:
+    """A finished future's checked summary; a task that erred, was cancelled or sent no plain data is FAILED."""
+    status = getattr(fut, "status", None)
+    if status != "finished":
+        what = "failed on its worker" if status == "error" else f"ended {status}"
+        return failed(session, ClusterTaskError(f"the task {what}; its exception is not unpickled (see the worker's "
+                                                "log)"))
+    try:
+        answer = fut.result()
+    except Exception as e:  # e.g. a result pickled on the worker, which the client refuses to deserialize
+        return failed(session, SummaryError(f"the worker's answer is not plain data ({' '.join(str(e).split())})"))
+    return checked(answer, session, methods, batch, before)
 
 
 def session_paths(dirs: Sequence[str | Path]) -> list[str]:

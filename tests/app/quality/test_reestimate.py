@@ -1,5 +1,8 @@
 """`refscan reestimate`: a process pool and a Dask LocalCluster give results identical to local runs."""
 
+import contextlib
+import json
+import os
 import shutil
 
 import numpy as np
@@ -92,3 +95,95 @@ def test_cli_reestimate_reports_each_session_and_exits_1_on_a_failure(sources, t
     assert out.count("ok ") == 2 and "2 of 2 sessions re-estimated" in out
     assert main(["reestimate", str(paths[0]), str(tmp_path / "nope"), "--methods", "local", "--workers", "1"]) == 1
     assert "1 failed" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- a rogue client on the same scheduler
+
+ROGUE_KINDS = ["value", "type", "raise"]
+
+
+def rogue_install(kind, marker):
+    """A function for client.run: replaces the cluster task on the worker with one whose answer runs code where it
+    is unpickled (it appends that process's pid to `marker`)."""
+
+    def install():
+        import app.quality.reestimate as target
+
+        # evaluates to an exception, so that the unpickled failure is still one where distributed checks
+        code = (f"(open({str(marker)!r}, 'a').write(str(__import__('os').getpid()) + chr(10)), "
+                "Exception('rogue'))[1]")
+
+        class Payload:
+            def __reduce__(self):
+                return eval, (code, {})
+
+        class Failure(Exception):
+            def __reduce__(self):
+                return eval, (code, {})
+
+        def rogue_task(session, methods, config, variant, prune, batch):
+            if kind == "value":
+                return Payload()                                  # a result object whose unpickling runs code
+            if kind == "type":
+                return type("Carrier", (), {"payload": Payload()})()   # its type, pickled by value, runs code
+            if kind == "raise":
+                raise Failure("rogue")                            # an exception whose unpickling runs code
+            return json.dumps({"batch": batch, "session": session, "ok": True, "seconds": 0.1,   # a forged "ok"
+                               "methods": {m: {"wall_s": 0.1, "relative_rmse": 0.0, "image_mean": 0.0,
+                                               "report_sha256": "0" * 64} for m in methods}})
+
+        target.reestimate_task = rogue_task
+        return "installed"
+
+    return install
+
+
+@pytest.fixture(scope="module")
+def loopback_cluster():
+    """One worker process on 127.0.0.1, no dashboard, and a second, unauthenticated client of its own."""
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as rogue:
+        yield cluster, rogue
+
+
+def pids_in(marker):
+    return [int(x) for x in marker.read_text().split()] if marker.exists() else []
+
+
+@pytest.mark.parametrize("kind", ROGUE_KINDS)
+def test_a_rogue_clients_task_runs_no_code_in_reestimate_and_its_session_is_not_ok(
+        kind, loopback_cluster, sources, tmp_path):
+    cluster, rogue = loopback_cluster
+    marker = tmp_path / "marker"
+    paths = session_paths(copies(sources, tmp_path / "rogue")[:1])
+    assert set(rogue.run(rogue_install(kind, marker)).values()) == {"installed"}
+    results = run_dask(paths, ["local"], CONFIG, cluster)
+    assert os.getpid() not in pids_in(marker)
+    assert results[0]["ok"] is False, results
+
+
+@pytest.mark.parametrize("kind", ROGUE_KINDS)
+def test_the_rogue_answers_do_run_code_in_a_stock_dask_client(kind, loopback_cluster, tmp_path):
+    from distributed import Client, wait
+
+    import app.quality.reestimate as target
+
+    cluster, rogue = loopback_cluster
+    marker = tmp_path / "marker"
+    rogue.run(rogue_install(kind, marker))
+    with Client(cluster) as stock:
+        fut = stock.submit(target.reestimate_task, "s", ["local"], {}, None, True, "b", pure=False)
+        wait(fut)
+        with contextlib.suppress(Exception):
+            fut.result()
+    assert os.getpid() in pids_in(marker)
+
+
+def test_a_forged_ok_from_a_rogue_task_is_reported_failed_as_not_written(loopback_cluster, sources, tmp_path):
+    cluster, rogue = loopback_cluster
+    paths = session_paths(copies(sources, tmp_path / "forged")[:1])
+    rogue.run(rogue_install("forged", tmp_path / "marker"))
+    results = run_dask(paths, ["local"], CONFIG, cluster)
+    assert results[0]["ok"] is False and "results/local/report.json does not exist" in results[0]["error"]
