@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from app.cli.progress import ProgressBar, event_lines
 from app.methods.pipeline import (
@@ -14,6 +15,8 @@ from app.methods.pipeline import (
     parse_methods,
     with_variant,
 )
+from app.quality.cluster_access import cluster_access
+from app.quality.cluster_config import ClusterConfig, load_cluster_config
 from app.quality.reestimate import format_summary, run_dask, run_pool, session_paths
 from app.quality.report import format_outcome, write_report
 from app.quality.stress import cases, run_stress
@@ -40,7 +43,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variant", choices=("paper", "robust", "joint"), help="as for refscan estimate")
     p.add_argument("--config", help="estimation TOML (default configs/estimation.toml); sent to every worker")
     p.add_argument("--workers", type=int, default=2, help="local processes (default 2; ignored with --scheduler)")
-    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a Dask distributed scheduler (docs/reestimate.md)")
+    p.add_argument("--scheduler", metavar="tls://HOST:PORT",
+                   help="a Dask distributed scheduler: tls:// with the lab's certificates, or tcp:// on this machine "
+                        "only (default: the --lab file's [cluster] scheduler; docs/reestimate.md)")
+    p.add_argument("--lab", help="lab TOML whose [cluster] table gives the scheduler and the TLS files")
+    p.add_argument("--tls-ca", metavar="CA.pem", help="the lab's CA certificate (overrides [cluster] tls_ca_file)")
+    p.add_argument("--tls-cert", metavar="CERT.pem", help="this client's certificate (overrides [cluster] tls_cert)")
+    p.add_argument("--tls-key", metavar="KEY.pem", help="this client's private key (overrides [cluster] tls_key)")
     p.add_argument("--full", action="store_true", help="leave nothing out (the full path; for measuring savings)")
     p.add_argument("--json", action="store_true")
 
@@ -78,7 +87,13 @@ def cmd_reestimate(a: argparse.Namespace) -> int:
     config = estimation_config_data(a.config)
     with_variant(load_estimation_config(a.config), a.variant)           # a bad config fails here, not on workers
     paths = session_paths(a.sessions)
-    where = f"Dask scheduler {a.scheduler}" if a.scheduler else f"{max(1, a.workers)} local processes"
+    cluster = cluster_config(a)
+    if cluster.scheduler:
+        access = cluster_access(cluster.scheduler, cluster)     # refused here, before any work, unless allowed
+        if not cluster.tls:
+            print(f"reestimate: note: {cluster.scheduler} without TLS: every user of this machine who can reach its "
+                  "port can run code on the workers and in this process (docs/reestimate.md)", file=sys.stderr)
+    where = f"Dask scheduler {access.address}" if cluster.scheduler else f"{max(1, a.workers)} local processes"
     print(f"reestimate: {len(paths)} sessions, methods {','.join(methods)}, on {where}", file=sys.stderr)
     with ProgressBar(len(paths), "reestimate") as bar:
         count = [0]
@@ -87,12 +102,20 @@ def cmd_reestimate(a: argparse.Namespace) -> int:
             count[0] += 1
             bar.update(count[0], ("ok " if res["ok"] else "FAILED ") + res["session"])
 
-        if a.scheduler:
-            results = run_dask(paths, methods, config, a.scheduler, a.variant, not a.full, tick)
+        if cluster.scheduler:
+            results = run_dask(paths, methods, config, cluster.scheduler, a.variant, not a.full, tick, cluster=cluster)
         else:
             results = run_pool(paths, methods, config, a.variant, a.workers, not a.full, tick)
     print(json.dumps(results, indent=2) if a.json else format_summary(results))
     return 0 if all(r["ok"] for r in results) else 1
+
+
+def cluster_config(a: argparse.Namespace) -> ClusterConfig:
+    """The --lab file's [cluster] table (none: no scheduler, no TLS) with --scheduler and the --tls-* files over it."""
+    base = load_cluster_config(a.lab) if a.lab else ClusterConfig()
+    files = {name: str(Path(value).expanduser().resolve()) if value else None
+             for name, value in (("tls_ca_file", a.tls_ca), ("tls_cert", a.tls_cert), ("tls_key", a.tls_key))}
+    return base.overridden(scheduler=a.scheduler, **files)
 
 
 def _registered() -> list[str]:

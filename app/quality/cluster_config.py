@@ -34,8 +34,9 @@ class ClusterConfig:
         given = [name for name in TLS_FIELDS if getattr(self, name)]
         if given and len(given) != len(TLS_FIELDS):
             missing = [name for name in TLS_FIELDS if name not in given]
-            raise ConfigError(f"{SECTION}.{missing[0]}", f"missing: {', '.join(TLS_FIELDS)} are given together "
-                                                         f"(only {', '.join(given)} given)")
+            raise ConfigError(f"{SECTION}.{missing[0]}", "missing: the CA, certificate and key (--tls-ca, --tls-cert, "
+                                                         f"--tls-key) are given together; only {', '.join(given)} "
+                                                         "given")
         if not self.connect_timeout > 0:
             raise ConfigError(f"{SECTION}.connect_timeout", f"must be > 0, got {self.connect_timeout}")
 
