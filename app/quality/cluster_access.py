@@ -60,9 +60,9 @@ def cluster_access(address: str, config: ClusterConfig) -> ClusterAccess:
             check_readable(getattr(config, name), f"{flag} (cluster.{name})")
         return ClusterAccess(address, config, loopback=is_loopback(host))
     if not is_loopback(host):
-        raise ClusterAccessError(f"refusing scheduler {address}: {host} is not this machine and no TLS is configured "
-                                 "(an unauthenticated Dask scheduler runs anyone's code; use tls:// with --tls-ca, "
-                                 "--tls-cert, --tls-key, or a scheduler on 127.0.0.1; docs/reestimate.md)")
+        raise ClusterAccessError(f"refusing scheduler {address}: {host} is not a loopback address and no TLS is "
+                                 "configured (an unauthenticated Dask scheduler runs anyone's code; use tls:// with "
+                                 "--tls-ca, --tls-cert, --tls-key, or a scheduler on 127.0.0.1; docs/reestimate.md)")
     return ClusterAccess(address, config, loopback=True)
 
 

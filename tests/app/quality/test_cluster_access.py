@@ -42,7 +42,7 @@ def tls_cluster(tmp_path_factory):
 
 @pytest.mark.parametrize("address", ["tcp://10.1.2.3:8786", "tcp://192.168.1.20:8786", "tcp://[2001:db8::1]:8786"])
 def test_a_tcp_scheduler_off_this_machine_is_refused_without_tls(address):
-    with pytest.raises(ClusterAccessError, match="not this machine and no TLS is configured"):
+    with pytest.raises(ClusterAccessError, match="not a loopback address and no TLS is configured"):
         cluster_access(address, ClusterConfig())
 
 

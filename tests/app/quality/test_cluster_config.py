@@ -57,9 +57,9 @@ def test_cli_refuses_the_labs_scheduler_off_this_machine_without_tls_with_exit_2
     path = lab(tmp_path, '[cluster]\nscheduler = "tcp://10.1.2.3:8786"\n')
     assert main(["reestimate", str(tmp_path), "--methods", "local", "--lab", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["refscan: error: refusing scheduler tcp://10.1.2.3:8786: 10.1.2.3 is not this machine and no TLS "
-                   "is configured (an unauthenticated Dask scheduler runs anyone's code; use tls:// with --tls-ca, "
-                   "--tls-cert, --tls-key, or a scheduler on 127.0.0.1; docs/reestimate.md)"]
+    assert err == ["refscan: error: refusing scheduler tcp://10.1.2.3:8786: 10.1.2.3 is not a loopback address and "
+                   "no TLS is configured (an unauthenticated Dask scheduler runs anyone's code; use tls:// with "
+                   "--tls-ca, --tls-cert, --tls-key, or a scheduler on 127.0.0.1; docs/reestimate.md)"]
 
 
 @pytest.mark.parametrize("args, says", [

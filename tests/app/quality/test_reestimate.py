@@ -187,3 +187,12 @@ def test_a_forged_ok_from_a_rogue_task_is_reported_failed_as_not_written(loopbac
     rogue.run(rogue_install("forged", tmp_path / "marker"))
     results = run_dask(paths, ["local"], CONFIG, cluster)
     assert results[0]["ok"] is False and "results/local/report.json does not exist" in results[0]["error"]
+
+
+def test_the_test_cluster_listens_on_loopback_only(loopback_cluster):
+    import psutil
+
+    me = psutil.Process()
+    pids = {me.pid, *(p.pid for p in me.children(recursive=True))}
+    listening = {c.laddr.ip for c in psutil.net_connections("tcp") if c.status == psutil.CONN_LISTEN and c.pid in pids}
+    assert listening == {"127.0.0.1"}
