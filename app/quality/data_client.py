@@ -12,6 +12,9 @@ Imported only where a cluster is asked for (it imports distributed).
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import Iterator
 from typing import Any
 
 import distributed
@@ -22,6 +25,8 @@ from app.quality.cluster_access import ClusterAccessError
 DATA_SERIALIZERS = ("msgpack",)
 # The error a failed task gets in place of its (pickled, never unpickled) exception.
 TASK_ERRED = "the task failed on its worker (its exception was not unpickled; see the worker's log)"
+# distributed logs each refused (pickled) result as CRITICAL with a traceback; the session's FAILED line says it.
+PROTOCOL_LOGGER = "distributed.protocol.core"
 # The scheduler reports that DataOnlyClient answers itself; a distributed version that routes them differently
 # would bypass the guard, so the client refuses to run then.
 GUARDED_REPORTS = ("key-in-memory", "task-erred")
@@ -60,3 +65,16 @@ def check_guarded(client: DataOnlyClient) -> None:
         if getattr(handlers.get(op), "__func__", None) is not own[op]:
             raise UnguardedClientError(f"distributed {distributed.__version__} routes {op!r} reports differently; "
                                        "refscan's guard against unpickling task data does not apply")
+
+
+@contextlib.contextmanager
+def refused_results_unlogged() -> Iterator[None]:
+    """While inside, distributed's protocol logger stays silent (its level is restored afterwards): a refused result
+    is reported as the session's FAILED line, not as a traceback on stderr."""
+    logger = logging.getLogger(PROTOCOL_LOGGER)
+    level = logger.level
+    logger.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)

@@ -110,9 +110,7 @@ def run_dask(sessions: Sequence[str], methods: Sequence[str], config: dict, sche
              cluster: ClusterConfig | None = None) -> list[dict]:
     """Re-estimate the sessions on a Dask distributed cluster (a scheduler address, or a LocalCluster), connecting
     only as cluster_access allows under `cluster` (default: no TLS, so a scheduler on loopback only)."""
-    from distributed import as_completed as dask_completed  # lazy: Dask (distributed) only when a cluster is asked for
-
-    from app.quality.data_client import DataOnlyClient  # lazy: it imports Dask (distributed)
+    from app.quality.data_client import DataOnlyClient, refused_results_unlogged  # lazy: it imports Dask
 
     cfg = cluster or ClusterConfig()
     access = cluster_access(str(getattr(scheduler, "scheduler_address", scheduler)), cfg)
@@ -120,18 +118,28 @@ def run_dask(sessions: Sequence[str], methods: Sequence[str], config: dict, sche
     before = {s: snapshot(s, methods) for s in sessions}
     client = DataOnlyClient(access.address, security=access.security(), timeout=f"{cfg.connect_timeout}s")
     try:
-        futures = {client.submit(reestimate_task, s, list(methods), config, variant, prune, batch, pure=False,
-                                 retries=0, key=f"refscan-reestimate-{batch}-{i}"): s for i, s in enumerate(sessions)}
-        done: dict[str, dict] = {}
-        for fut in dask_completed(list(futures)):
-            session = futures[fut]
-            res = answer_of(fut, session, methods, batch, before[session])
-            done[session] = res
-            if progress:
-                progress(res)
-        return [done[s] for s in sessions]
+        with refused_results_unlogged():
+            return collect(client, sessions, methods, config, variant=variant, prune=prune, batch=batch,
+                           before=before, progress=progress)
     finally:
         client.close()
+
+
+def collect(client: object, sessions: Sequence[str], methods: Sequence[str], config: dict, *, variant: str | None,
+            prune: bool, batch: str, before: Mapping[str, Mapping[str, Fingerprint | None]],
+            progress: Callable[[dict], None] | None) -> list[dict]:
+    """Submit one task per session and gather their checked summaries, in the order of `sessions`."""
+    from distributed import as_completed as dask_completed  # lazy: Dask (distributed) only when a cluster is asked for
+
+    futures = {client.submit(reestimate_task, s, list(methods), config, variant, prune, batch, pure=False, retries=0,
+                             key=f"refscan-reestimate-{batch}-{i}"): s for i, s in enumerate(sessions)}
+    done: dict[str, dict] = {}
+    for fut in dask_completed(list(futures)):
+        session = futures[fut]
+        done[session] = answer_of(fut, session, methods, batch, before[session])
+        if progress:
+            progress(done[session])
+    return [done[s] for s in sessions]
 
 
 def answer_of(fut: object, session: str, methods: Sequence[str], batch: str,

@@ -93,15 +93,30 @@ def test_a_client_without_the_labs_certificates_cannot_connect_to_a_tls_schedule
             Client(where, security=security, timeout="3s")
 
 
-def test_the_tls_scheduler_rejects_a_connection_without_a_client_certificate(tls_cluster):
-    cluster, _ = tls_cluster
+def first_reply(cluster, files=None):
+    """What a bare TLS client (trusting any server) first receives from the scheduler: bytes, b"" (closed) or the
+    SSLError of the server's alert; with files, it presents that certificate."""
     host, port = cluster.scheduler_address.removeprefix("tls://").rsplit(":", 1)
     ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
-    ctx.check_hostname, ctx.verify_mode = False, ssl.CERT_NONE      # a client that trusts anything, holds no cert
-    with socket.create_connection((host, int(port)), timeout=5) as raw, ctx.wrap_socket(raw) as conn:
-        with pytest.raises(ssl.SSLError, match="certificate required"):
-            conn.sendall(b"hello")
-            conn.recv(16)
+    ctx.check_hostname, ctx.verify_mode = False, ssl.CERT_NONE
+    if files:
+        ctx.load_cert_chain(files["tls_cert"], files["tls_key"])
+    with socket.create_connection((host, int(port)), timeout=10) as raw:
+        try:
+            with ctx.wrap_socket(raw) as conn:
+                return conn.recv(16)                  # a Dask server speaks first (its handshake)
+        except ssl.SSLError as e:                     # the server's "certificate required" alert, or its hang-up
+            return e
+
+
+def test_the_tls_scheduler_rejects_a_connection_without_a_client_certificate(tls_cluster):
+    reply = first_reply(tls_cluster[0])
+    assert reply == b"" or isinstance(reply, ssl.SSLError), reply
+
+
+def test_the_tls_scheduler_answers_a_connection_with_the_labs_certificate(tls_cluster):
+    reply = first_reply(*tls_cluster)
+    assert isinstance(reply, bytes) and reply != b"", reply
 
 
 def test_over_tls_with_the_labs_certificates_reestimate_gives_the_in_process_results(tls_cluster, tmp_path):
