@@ -1,6 +1,7 @@
 """Which schedulers `refscan reestimate` connects to: tls:// with the lab's certificates, tcp:// on loopback only;
 a TLS scheduler admits no client without a certificate the lab's CA signed."""
 
+import asyncio
 import socket
 import ssl
 
@@ -82,15 +83,40 @@ def test_an_address_that_is_not_tcp_or_tls_host_port_is_refused(address):
         cluster_access(address, ClusterConfig())
 
 
-def test_a_client_without_the_labs_certificates_cannot_connect_to_a_tls_scheduler(tls_cluster):
-    from distributed import Client, Security
+async def connect(address, security):
+    """Connect a Dask client (on this event loop, no loop thread) and close it again."""
+    from distributed import Client
 
-    cluster, _ = tls_cluster
-    address = cluster.scheduler_address
-    tcp = address.replace("tls://", "tcp://")
-    for where, security in [(address, None), (tcp, None), (address, Security.temporary())]:
-        with pytest.raises((OSError, TypeError, ValueError)):
-            Client(where, security=security, timeout="3s")
+    client = Client(address, security=security, asynchronous=True, timeout="10s")
+    try:
+        await client
+    finally:
+        await client.close()
+
+
+@pytest.mark.parametrize("how, refusal, says", [
+    ("no certificate", TypeError, "TLS expects a `ssl_context`"),
+    ("plain tcp", OSError, None),
+    ("another CA's certificate", OSError, "TLS certificate does not match"),
+])
+def test_a_client_without_the_labs_certificates_cannot_connect_to_a_tls_scheduler(how, refusal, says, tls_cluster):
+    from distributed import Security
+
+    address = tls_cluster[0].scheduler_address
+    where, security = {"no certificate": (address, None),
+                       "plain tcp": (address.replace("tls://", "tcp://"), None),
+                       "another CA's certificate": (address, Security.temporary())}[how]
+    with pytest.raises(refusal, match=says):
+        asyncio.run(connect(where, security))
+
+
+def test_a_client_with_the_labs_certificates_connects_to_the_tls_scheduler(tls_cluster):
+    from distributed import Security
+
+    cluster, files = tls_cluster
+    asyncio.run(connect(cluster.scheduler_address, Security(
+        require_encryption=True, tls_ca_file=files["tls_ca_file"], tls_client_cert=files["tls_cert"],
+        tls_client_key=files["tls_key"])))
 
 
 def first_reply(cluster, files=None):
