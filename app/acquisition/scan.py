@@ -240,12 +240,9 @@ def _create(setup: ScanSetup) -> Session:
         extra["acquisition"]["planner_config"] = str(Path(setup.planner_path).resolve())
     if setup.options is not None:
         extra["render"] = _render_table(setup.options)
-    session = Session.create(setup.out, setup.rig, setup.object_name, scene=setup.scene,
-                             seed=setup.options.seed if setup.options else None, extra=extra,
-                             overwrite=setup.clear_debris)
-    if setup.held_out:
-        session.set_held_out(list(setup.held_out))
-    return session
+    return Session.create(setup.out, setup.rig, setup.object_name, scene=setup.scene,
+                          seed=setup.options.seed if setup.options else None, held_out=list(setup.held_out or ()),
+                          extra=extra, overwrite=setup.clear_debris)
 
 
 def _render_table(options: SimOptions) -> dict:

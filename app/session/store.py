@@ -200,13 +200,20 @@ class Session:
 
     @classmethod
     def create(cls, path: str | Path, rig: RigConfig, object_name: str, *, scene: str | None = None,
-               seed: int | None = None, extra: dict | None = None, overwrite: bool = False) -> Session:
-        """Start a new session; a non-empty directory is refused, or with overwrite moved aside (never deleted)."""
+               seed: int | None = None, held_out: list[int] | None = None, extra: dict | None = None,
+               overwrite: bool = False) -> Session:
+        """Start a new session; a non-empty directory is refused, or with overwrite moved aside (never deleted).
+
+        Everything given here (held-out lamps and extra tables included) is in the first session.toml, so a run
+        killed right after creating the session resumes with all of it.
+        """
         path = Path(path)
         meta = _new_session_table(path, object_name, scene, seed)
         extra = _check_extra(path, extra)
+        lamps = {} if not held_out else {"held_out": {"lamps": _check_lamps(
+            lambda m: SessionError(f"session {path}: {m}"), "held_out.lamps", held_out, rig.n_lamps)}}
         replaced = _make_room(path, overwrite)
-        data = {"session": meta, "rig": rig.to_toml_dict(), "plan": {"lamps": []}, "captures": {}, **extra}
+        data = {"session": meta, "rig": rig.to_toml_dict(), "plan": {"lamps": []}, **lamps, "captures": {}, **extra}
         session = cls(path, data, rig)
         session._save()
         fields = {"object": object_name, **({"replaced": str(replaced)} if replaced else {})}

@@ -20,7 +20,7 @@ from app.session.store import Session
 ROOT = Path(__file__).resolve().parents[3]
 SCAN_ARGS = ["--scene", "vase", "--rows", "32", "--cols", "32", "--seed", "7", "--spp", "2", "--bounces", "1",
              "--held-out", "29"]
-KILL_POINTS = [("range_scanned", 1), ("lamp_on", 2), ("capture_stored", 4)]
+KILL_POINTS = [("session_created", 1), ("range_scanned", 1), ("lamp_on", 2), ("capture_stored", 4)]
 
 
 def refscan(*args: object) -> list[str]:

@@ -409,3 +409,15 @@ lamp_003 = {{ file = "captures/lamp_003.exr", sha256 = "{sha}", captured = "2025
     s = Session.open(d, verify=True)
     assert s.captured_lamps() == [3] and s.pending_lamps() == [40]
     assert np.array_equal(s.read_capture(3), _rgb())
+
+
+def test_held_out_lamps_given_at_creation_are_in_the_first_manifest(tmp_path, rig):
+    Session.create(tmp_path / "s", rig, "spot", held_out=[29, 3])
+    written = tomllib.loads((tmp_path / "s" / "session.toml").read_text())
+    assert written["held_out"]["lamps"] == [29, 3]
+
+
+def test_a_bad_held_out_lamp_at_creation_is_refused_before_anything_is_written(tmp_path, rig):
+    with pytest.raises(SessionError, match="held_out.lamps"):
+        Session.create(tmp_path / "s", rig, "spot", held_out=[rig.n_lamps])
+    assert not (tmp_path / "s").exists()
