@@ -202,6 +202,12 @@ class Renderer:
         r[self._hit_idx] = -np.einsum("ij,ij->i", pts[:, :2], self._dirs[self._hit_idx, :2])
         return r.reshape(self.shape)
 
+    def true_normals(self) -> np.ndarray:
+        """The tracer's normal of each pixel's first hit [R, C, 3] (facing the camera), NaN where the ray missed."""
+        out = np.full((len(self._dirs), 3), np.nan)
+        out[self._hit_idx] = self.primary.normals[self._hit_idx]
+        return out.reshape(*self.shape, 3)
+
     def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ground-truth rho_d [R,C,3], rho_s [R,C,3], sigma [R,C] at each pixel's surface point (NaN: no surface)."""
         rho_d, rho_s, sigma = self._mats

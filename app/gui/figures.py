@@ -66,8 +66,10 @@ def _state_bar(fig: Figure, ax, im) -> None:
 
 
 def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, rig: RigConfig, method: str) -> None:
-    """rho_d as RGB; rho_s and sigma with colour bars; the flags' overall state per pixel."""
-    axes = fig.subplots(2, 2)
+    """rho_d as RGB; rho_s and sigma with colour bars; the flags' overall state per pixel; the normal confidence
+    (params.exr's normal_confidence) as a fifth panel where the result has it."""
+    conf = params.get("normal_confidence")
+    axes = fig.subplots(2, 2) if conf is None else fig.subplots(2, 3)
     no_surface = overall_state(flags) == 0
     rho_d = np.clip(np.nan_to_num(params["rho_d"], nan=0.93), 0, 1)
     rho_d[no_surface] = 0.93
@@ -87,6 +89,13 @@ def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, r
                            norm=norm, interpolation="nearest")
     _image_axes(axes[1, 1], rig, "flags: how each pixel was determined")
     _state_bar(fig, axes[1, 1], im)
+    if conf is not None:
+        shown = np.where(no_surface, np.nan, conf)
+        im = axes[0, 2].imshow(shown, origin="lower", extent=_extent(rig), aspect="auto", cmap=_cmap("viridis"),
+                               vmin=0, vmax=1, interpolation="nearest")
+        _image_axes(axes[0, 2], rig, "normal confidence (range scan)")
+        fig.colorbar(im, ax=axes[0, 2], label="confidence 0..1")
+        axes[1, 2].axis("off")
     fig.tight_layout()
 
 

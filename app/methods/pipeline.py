@@ -17,7 +17,15 @@ from app.methods.events import Emitter, EstimationSink, Stage, emitter, silent
 from app.methods.local import run_local
 from app.methods.method_report import Coverage, FullPathTimes, ImageError, MethodReport, SkippedStage, TruthError
 from app.methods.photon import forward_photon, run_photon
-from app.methods.prepared import MethodOutput, PipelineError, Prepared, captured_radiance, coverage, prepare
+from app.methods.prepared import (
+    MethodOutput,
+    PipelineError,
+    Prepared,
+    captured_radiance,
+    coverage,
+    normal_confidence_map,
+    prepare,
+)
 from app.methods.radiosity import forward_radiosity, run_radiosity
 from app.methods.savings import method_seconds_on_sample
 from app.session.publish import publish_results
@@ -286,7 +294,8 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
             truth_error=None if errors["truth_error"] is None else TruthError.from_json(errors["truth_error"]),
         )
         em.check()
-        publish_results(session, method, out.maps, out.flags, report.to_json())
+        maps = {**out.maps, "normal_confidence": normal_confidence_map(prep)}   # docs/session-format.md
+        publish_results(session, method, maps, out.flags, report.to_json())
         session.log("estimated", method=method, wall_s=wall_s["total"])
         reports[method] = report
     em.done(f"done in {time.perf_counter() - t_all:.1f} s")

@@ -12,12 +12,14 @@ import numpy as np
 from app.methods.savings import shadow_rays_seconds
 from app.session.store import Session
 from estimation.core.fill import fill
+from estimation.core.normals import NormalConfig
 from estimation.core.observe import Observations, observation_geometry, select_lamps
 from estimation.core.states import (
     COLUMN_INTERPOLATED,
     ESTIMATED,
     NO_SURFACE,
     NOT_ESTIMABLE,
+    NOTE_LOW_NORMAL_CONFIDENCE,
     WINDOW_FILLED,
     overall_state,
     pack_flags,
@@ -191,9 +193,24 @@ def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: n
     spec_f, s_new = fill(to_maps(prep, spec), state_map(prep, specular), prep.surface, window,
                          np.array([0, 0, 0, sigma_default]))
     note_map = np.zeros(prep.surface.size, np.uint32)
-    note_map[prep.obs.pixels] = notes
+    note_map[prep.obs.pixels] = notes | low_confidence_notes(prep)
     flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
     return {"rho_d": rho_d_map, "rho_s": spec_f[..., :3], "sigma": spec_f[..., 3]}, flags
+
+
+def low_confidence_notes(prep: Prepared) -> np.ndarray:
+    """[N] NOTE_LOW_NORMAL_CONFIDENCE where the point's normal confidence is below the normals' low_confidence."""
+    conf = prep.obs.normal_confidence
+    if conf is None:
+        return np.zeros(len(prep.obs.pixels), np.uint32)
+    return np.where(conf < NormalConfig().low_confidence, NOTE_LOW_NORMAL_CONFIDENCE, 0).astype(np.uint32)
+
+
+def normal_confidence_map(prep: Prepared) -> np.ndarray:
+    """The normal confidence on the grid [R, C] (params.exr's normal_confidence; 0 where no surface point)."""
+    conf = prep.obs.normal_confidence
+    vals = np.zeros(len(prep.obs.pixels)) if conf is None else conf
+    return to_maps(prep, vals[:, None].astype(np.float64), 0.0)[..., 0]
 
 
 def fill_function(prep: Prepared, window: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

@@ -40,6 +40,7 @@ class Observations:
     interior: np.ndarray   # [N] bool: all 6 grid triangles around the vertex exist (its normal is two-sided)
     shadow_rays: int       # occlusion rays cast (0 when skipped)
     shadows_skipped: bool  # True when the surface was found convex and no shadow ray was needed
+    normal_confidence: np.ndarray | None = None  # [N] the normal's confidence (normals.py); None: not estimated
 
     @property
     def visible(self) -> np.ndarray:
@@ -67,7 +68,9 @@ def select_points(obs: Observations, idx: np.ndarray) -> Observations:
     return dataclasses.replace(obs, pixels=obs.pixels[idx], points=obs.points[idx], normals=obs.normals[idx],
                                view=obs.view[idx], cos_v=obs.cos_v[idx], irradiance=obs.irradiance[:, idx],
                                cos_d=obs.cos_d[:, idx], theta_r=obs.theta_r[:, idx],
-                               shadowed=obs.shadowed[:, idx], cls=obs.cls[:, idx], interior=obs.interior[idx])
+                               shadowed=obs.shadowed[:, idx], cls=obs.cls[:, idx], interior=obs.interior[idx],
+                               normal_confidence=None if obs.normal_confidence is None
+                               else obs.normal_confidence[idx])
 
 
 def concave_vertices(mesh: GridMesh, tol: float = 1e-3) -> np.ndarray:
@@ -185,4 +188,5 @@ def observation_geometry(
         pixels=pixels, points=points, normals=normals, view=view, cos_v=cos_v, lamps=lamps,
         irradiance=gains[:, None] / d2, cos_d=cos_d, theta_r=theta_r, shadowed=shadowed, cls=cls,
         interior=faces_per_vertex[vid] == 6, shadow_rays=n_rays, shadows_skipped=not shadows,
+        normal_confidence=mesh.confidence[vid],
     )

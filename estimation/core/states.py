@@ -23,9 +23,10 @@ NOTE_ILL_CONDITIONED = 1 << 17         # the specular system was ill-conditioned
 NOTE_CLIPPED_EXCLUDED = 1 << 18        # a saturated observation was left out
 NOTE_DIVERGED = 1 << 19                # an interreflection solve could not be trusted here
 NOTE_MISFIT = 1 << 20                  # the model does not explain the observations within the noise
+NOTE_LOW_NORMAL_CONFIDENCE = 1 << 21   # the range scan's normal here is unsure (a crease, a depth edge, a spike)
 NOTE_NAMES = {NOTE_SPECULAR_NOT_DETECTED: "specular not detected", NOTE_ILL_CONDITIONED: "ill-conditioned",
               NOTE_CLIPPED_EXCLUDED: "clipped observation excluded", NOTE_DIVERGED: "interreflection untrusted",
-              NOTE_MISFIT: "model misfit"}
+              NOTE_MISFIT: "model misfit", NOTE_LOW_NORMAL_CONFIDENCE: "low normal confidence"}
 
 
 def pack_flags(diffuse: np.ndarray, specular: np.ndarray, notes: np.ndarray) -> np.ndarray:

@@ -1,4 +1,8 @@
-"""Range image to surface: the cylindrical grid mesh (one vertex per valid pixel) and its normals."""
+"""Range image to surface: the cylindrical grid mesh (one vertex per valid pixel) and its normals.
+
+The normals are the crease-aware estimate of estimation/core/normals.py (docs/geometry.md), the one source of
+normals for every method, the planner and re-lighting.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from estimation.core.normals import NormalConfig, crease_normals, depth_edge_pixels
 from estimation.core.rig import RigConfig, pixel_to_xyz, view_vectors
 
 
@@ -15,9 +20,10 @@ class GridMesh:
 
     vertices: np.ndarray       # [V, 3] float64
     faces: np.ndarray          # [F, 3] int64, wound so normals face the camera side (outward)
-    normals: np.ndarray        # [V, 3] unit vertex normals (area-weighted), NaN for a vertex with no face
+    normals: np.ndarray        # [V, 3] unit crease-aware normals (normals.py), NaN for a vertex with no face
     pixel_vertex: np.ndarray   # [R, C] int64 vertex of each pixel, -1 where the range is missing
     vertex_pixel: np.ndarray   # [V] int64 flat pixel index (i*C + j) of each vertex
+    confidence: np.ndarray     # [V] normal confidence in [0, 1] (normals.py), 0 where no normal
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -28,6 +34,12 @@ class GridMesh:
         """Vertex normals laid out on the grid [R, C, 3], NaN where a pixel has no vertex or no face."""
         out = np.full(self.shape + (3,), np.nan)
         out.reshape(-1, 3)[self.vertex_pixel] = self.normals
+        return out
+
+    def pixel_confidence(self) -> np.ndarray:
+        """Normal confidence laid out on the grid [R, C], 0 where a pixel has no vertex or no normal."""
+        out = np.zeros(self.shape)
+        out.reshape(-1)[self.vertex_pixel] = self.confidence
         return out
 
     def pixel_points(self) -> np.ndarray:
@@ -149,11 +161,13 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def range_to_mesh(range_image: np.ndarray, rig: RigConfig, depth_jump: float | None = None,
-                  straight: tuple[float, float] | None = None) -> GridMesh:
+                  straight: tuple[float, float] | None = None, *,
+                  normals: NormalConfig | None = None) -> GridMesh:
     """Grid mesh of a range image (RIG.md layout); depth_jump defaults to the rig's mesh.depth_jump.
 
     straight = (max_jump, max_turn_deg) also keeps the faces across range steps that straight_edges passes, and
-    drops quads that fold over themselves.
+    drops quads that fold over themselves. Every vertex on a face gets the crease-aware normal of its pixel
+    (normals.py; the area-weighted vertex normal, at confidence 0, where no candidate fit exists).
     """
     r = np.asarray(range_image, np.float64)
     if r.shape != (rig.n_rows, rig.n_cols):
@@ -161,12 +175,18 @@ def range_to_mesh(range_image: np.ndarray, rig: RigConfig, depth_jump: float | N
     valid = valid_range(r, rig)
     xyz = pixel_to_xyz(rig, r)
     continued = None if straight is None else straight_edges(xyz, valid, *straight)
-    tris = grid_triangles(valid, r, rig.depth_jump if depth_jump is None else depth_jump, continued,
-                          None if straight is None else xyz)
+    jump = rig.depth_jump if depth_jump is None else depth_jump
+    tris = grid_triangles(valid, r, jump, continued, None if straight is None else xyz)
     vertex_pixel = np.nonzero(valid.reshape(-1))[0]
     pixel_vertex = np.full(r.size, -1, np.int64)
     pixel_vertex[vertex_pixel] = np.arange(len(vertex_pixel))
     vertices = xyz.reshape(-1, 3)[vertex_pixel]
     faces = face_the_camera(vertices, pixel_vertex[tris], view_vectors(rig).reshape(-1, 3)[tris].sum(axis=1))
-    return GridMesh(vertices=vertices, faces=faces, normals=vertex_normals(vertices, faces),
-                    pixel_vertex=pixel_vertex.reshape(r.shape), vertex_pixel=vertex_pixel)
+    est = crease_normals(xyz, view_vectors(rig), depth_edge_pixels(r, valid, jump),
+                         config=normals or NormalConfig())
+    ring = vertex_normals(vertices, faces)
+    fitted = est.normals.reshape(-1, 3)[vertex_pixel]
+    use = np.isfinite(ring).all(axis=1) & np.isfinite(fitted).all(axis=1)
+    return GridMesh(vertices=vertices, faces=faces, normals=np.where(use[:, None], fitted, ring),
+                    pixel_vertex=pixel_vertex.reshape(r.shape), vertex_pixel=vertex_pixel,
+                    confidence=np.where(use, est.confidence.reshape(-1)[vertex_pixel], 0.0))

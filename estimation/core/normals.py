@@ -1,0 +1,305 @@
+"""Crease-aware surface normals of a range image, with a per-pixel confidence (docs/geometry.md).
+
+Per pixel, least-squares planes are fitted to candidate neighbourhoods of the cylindrical grid's 3D points
+(RIG.md; the column axis wraps around): the centred (2k+1)^2 window and its 4 quadrants and 4 halves, for every
+half-width k of NormalConfig.scales, all pixels at once. The centred fit is kept, up to the largest scale whose
+residual stays within the noise or within smooth_ratio times the best one-sided fit's (a smooth surface: every
+window fits about as well); where it does not (a crease or a depth edge runs through the window), the one-sided
+candidate that fits best wins, the largest among those that fit equally well. On a piecewise-planar surface a
+pixel whose hit lies on a face so gets the face's normal next to a crease or a depth edge, and a smooth surface
+keeps the centred (unbiased) fit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# A plane fit is degenerate when its points lie nearly on a line: the middle eigenvalue of their scatter below
+# this share of the largest (a 1-pixel-wide strip, a row of points along a hole).
+DEGENERATE_SPREAD = 1e-4
+# A candidate fit needs this many points off the centre's grid row, and as many off its column (see candidate_fits).
+OFF_LINE_POINTS = 2
+# Every fit's residual has this floor (m^2), so that exact planes compare as equal rather than by rounding.
+RESIDUAL_FLOOR = 1e-18
+
+
+@dataclass(frozen=True)
+class NormalConfig:
+    """Knobs of the crease-aware normal estimate (estimation/core/normals.py)."""
+
+    scales: tuple[int, ...] = (1, 2, 3)   # window half-widths tried: 3x3, 5x5, 7x7
+    min_points: int = 4                   # a candidate fit needs this many points (3 leave no residual)
+    noise_sigmas: float = 3.0             # residuals within this many noise SDs (estimated per image) are noise
+    smooth_ratio: float = 4.0             # the centred fit stays while its residual <= this x the best one-sided
+    grow_ratio: float = 1.5               # a larger centred window is taken while its residual <= this x the last
+    accept_ratio: float = 1.5             # one-sided fits within this x the best one's residual fit equally well
+    agree_deg: float = 6.0                # disagreement of equally good fits at which confidence falls to 1/e
+    flatness: float = 0.05                # residual / window extent at which confidence falls to 1/e
+    edge_confidence: float = 0.4          # cap next to a depth edge (the surface beyond is unseen)
+    low_confidence: float = 0.5           # below this a pixel is flagged NOTE_LOW_NORMAL_CONFIDENCE
+
+    def __post_init__(self) -> None:
+        if not self.scales or any(int(k) != k or k < 1 for k in self.scales) or list(self.scales) != sorted(
+                set(self.scales)):
+            raise ValueError(f"normals.scales = {self.scales!r}; expected increasing integers >= 1")
+        if self.min_points < 4:
+            raise ValueError(f"normals.min_points = {self.min_points}; expected >= 4")
+        for name in ("noise_sigmas", "smooth_ratio", "grow_ratio", "accept_ratio", "agree_deg", "flatness"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"normals.{name} = {getattr(self, name)}; expected > 0")
+        for name in ("edge_confidence", "low_confidence"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"normals.{name} = {getattr(self, name)}; expected 0..1")
+
+
+@dataclass(frozen=True)
+class SurfaceNormals:
+    """The per-pixel normal estimate: unit normals facing the camera and their confidence."""
+
+    normals: np.ndarray      # [R, C, 3] float64, NaN where no candidate fit exists
+    confidence: np.ndarray   # [R, C] float64 in [0, 1], 0 where no normal
+    centred: np.ndarray      # [R, C] bool: the centred fit was kept (a smooth neighbourhood)
+    scale: np.ndarray        # [R, C] int64 half-width of the chosen window, 0 where none
+    noise: float             # the residual taken for noise (m): median of the 5x5 centred quadric fits
+
+# The 9 candidates over the cells of a window (rows: di < 0, = 0, > 0; columns: dj < 0, = 0, > 0): the centred
+# window, the 4 halves, the 4 quadrants. Every candidate holds the centre cell (1, 1).
+_CELL_ROWS = ((0, 1, 2), (0, 1), (1, 2))
+_CANDIDATES = (
+    ((0, 1, 2), (0, 1, 2)),
+    ((0, 1), (0, 1, 2)), ((1, 2), (0, 1, 2)), ((0, 1, 2), (0, 1)), ((0, 1, 2), (1, 2)),
+    ((0, 1), (0, 1)), ((0, 1), (1, 2)), ((1, 2), (0, 1)), ((1, 2), (1, 2)),
+)
+
+
+def shifted(points: np.ndarray, di: int, dj: int) -> np.ndarray:
+    """points[i + di, (j + dj) mod C] at [i, j] (columns wrap around the axis, rows do not: NaN beyond)."""
+    out = np.roll(points, -dj, axis=1)
+    if di > 0:
+        out = np.concatenate([out[di:], np.full_like(out[:di], np.nan)])
+    elif di < 0:
+        out = np.concatenate([np.full_like(out[:(-di)], np.nan), out[:di]])
+    return out
+
+
+def cell_moments(points: np.ndarray, scales: tuple[int, ...]) -> np.ndarray:
+    """[S, 3, 3, R, C, 10] moments (1, d, d d^T upper) of the offsets d = P(i+di, j+dj) - P(i, j) per window cell
+    (sign of di, sign of dj) over the windows max(|di|, |dj|) <= k of each scale k; NaN points count for nothing."""
+    n_rows, n_cols = points.shape[:2]
+    kmax = max(scales)
+    ring = np.zeros((kmax + 1, 3, 3, n_rows, n_cols, 10))
+    for di in range(-kmax, kmax + 1):
+        for dj in range(-kmax, kmax + 1):
+            d = shifted(points, di, dj) - points
+            ok = np.isfinite(d).all(-1)
+            d = np.where(ok[..., None], d, 0.0)
+            x, y, z = d[..., 0], d[..., 1], d[..., 2]
+            m = ring[max(abs(di), abs(dj)), int(np.sign(di)) + 1, int(np.sign(dj)) + 1]
+            m[..., 0] += ok
+            for c, v in enumerate((x, y, z, x * x, x * y, x * z, y * y, y * z, z * z), start=1):
+                m[..., c] += v
+    cum = np.cumsum(ring, axis=0)
+    return cum[list(scales)]
+
+
+def smallest_eigen(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (largest, middle, smallest) and the unit eigenvector of the smallest of symmetric 3x3 matrices
+    given as [..., 6] (xx, xy, xz, yy, yz, zz), in closed form (Smith 1961), vectorised."""
+    a00, a01, a02, a11, a12, a22 = (cov[..., k] for k in range(6))
+    q = (a00 + a11 + a22) / 3
+    p1 = a01**2 + a02**2 + a12**2
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2 * p1
+    p = np.sqrt(p2 / 6)
+    ps = np.where(p > 0, p, 1.0)
+    b00, b11, b22 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps
+    b01, b02, b12 = a01 / ps, a02 / ps, a12 / ps
+    det = b00 * (b11 * b22 - b12**2) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = np.arccos(np.clip(det / 2, -1.0, 1.0)) / 3
+    l1 = q + 2 * p * np.cos(phi)
+    l3 = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    l2 = 3 * q - l1 - l3
+    rows = np.stack([np.stack([a00 - l3, a01, a02], -1), np.stack([a01, a11 - l3, a12], -1),
+                     np.stack([a02, a12, a22 - l3], -1)], -2)
+    crosses = np.stack([np.cross(rows[..., 0, :], rows[..., 1, :]), np.cross(rows[..., 0, :], rows[..., 2, :]),
+                        np.cross(rows[..., 1, :], rows[..., 2, :])], -2)
+    size = np.einsum("...ij,...ij->...i", crosses, crosses)
+    best = np.take_along_axis(crosses, np.argmax(size, -1)[..., None, None], -2)[..., 0, :]
+    norm = np.linalg.norm(best, axis=-1, keepdims=True)
+    vec = np.where(norm > 0, best / np.where(norm > 0, norm, 1.0), np.nan)
+    return l1, l2, np.maximum(l3, 0.0), vec
+
+
+def candidate_fits(moments: np.ndarray, toward: np.ndarray, min_points: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Plane fits of the 9 candidates per scale: normals [S, 9, R, C, 3] facing `toward` [R, C, 3], the score
+    sqrt(unbiased residual variance + centre distance^2) [S, 9, R, C] (inf where no fit), the extent sqrt(middle
+    eigenvalue), the point counts, and whether each fit exists."""
+    cand = np.stack([moments[:, list(r)][:, :, list(c)].sum(axis=(1, 2)) for r, c in _CANDIDATES], 1)
+    # points off the centre's row and off its column: one grid row (or column) alone lies in a plane through
+    # the axis (or across it) whatever the surface, so a fit needs both
+    m0 = moments[..., 0]
+    off_row = np.stack([m0[:, [i for i in r if i != 1]][:, :, list(c)].sum(axis=(1, 2)) for r, c in _CANDIDATES], 1)
+    off_col = np.stack([m0[:, list(r)][:, :, [j for j in c if j != 1]].sum(axis=(1, 2)) for r, c in _CANDIDATES], 1)
+    n = cand[..., 0]
+    ns = np.where(n > 0, n, 1.0)
+    mean = cand[..., 1:4] / ns[..., None]
+    second = cand[..., 4:10] / ns[..., None]
+    mx, my, mz = mean[..., 0], mean[..., 1], mean[..., 2]
+    cov = second - np.stack([mx * mx, mx * my, mx * mz, my * my, my * mz, mz * mz], -1)
+    l1, l2, l3, vec = smallest_eigen(cov)
+    flip = np.einsum("...k,...k", vec, np.broadcast_to(toward, vec.shape)) < 0
+    vec = np.where(flip[..., None], -vec, vec)
+    off = np.einsum("...k,...k", vec, mean)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = l3 * n / np.maximum(n - 3, 1)
+        ok = ((n >= min_points) & (l2 > DEGENERATE_SPREAD * l1) & np.isfinite(vec).all(-1)
+              & (off_row >= OFF_LINE_POINTS) & (off_col >= OFF_LINE_POINTS))
+    score = np.where(ok, np.sqrt(var + off**2 + RESIDUAL_FLOOR), np.inf)
+    return vec, score, np.sqrt(np.maximum(l2, 0.0)), n, ok
+
+
+def tangent_frames(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents t1, t2 [..., 3] with (t1, t2, normal) right-handed, for unit normals [..., 3]."""
+    helper = np.where((np.abs(normal[..., 2:3]) < 0.9), [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    t1 = helper - np.einsum("...k,...k", helper, normal)[..., None] * normal
+    t1 /= np.linalg.norm(t1, axis=-1, keepdims=True)
+    return t1, np.cross(normal, t1)
+
+
+def quadric_fits(points: np.ndarray, normal: np.ndarray, unit: np.ndarray, scales: tuple[int, ...]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centred height-field quadrics w = a + b u + c v + d u^2 + e uv + f v^2 over the windows of each scale, in
+    the frame (u, v, w) of the rough normal [R, C, 3] at each point, lengths in `unit` [R, C] (m): the normal at
+    the point (n - b t1 - c t2, [S, R, C, 3]), the score sqrt(unbiased residual variance + a^2) in m (a: the
+    point's distance from the fitted surface), inf where no fit, and whether each fit exists."""
+    n_rows, n_cols = points.shape[:2]
+    kmax = max(scales)
+    iu = np.triu_indices(6)
+    ring = np.zeros((kmax + 1, n_rows, n_cols, len(iu[0]) + 7))
+    t1, t2 = tangent_frames(normal)
+    inv = 1.0 / unit
+    for di in range(-kmax, kmax + 1):
+        for dj in range(-kmax, kmax + 1):
+            d = shifted(points, di, dj) - points
+            ok = np.isfinite(d).all(-1) & np.isfinite(normal).all(-1)
+            d = np.where(ok[..., None], d, 0.0)
+            u = np.einsum("...k,...k", d, t1) * inv
+            v = np.einsum("...k,...k", d, t2) * inv
+            w = np.einsum("...k,...k", d, normal) * inv
+            mono = np.stack([ok.astype(np.float64), u, v, u * u, u * v, v * v], -1) * ok[..., None]
+            acc = ring[max(abs(di), abs(dj))]
+            acc[..., : len(iu[0])] += mono[..., iu[0]] * mono[..., iu[1]]
+            acc[..., len(iu[0]): -1] += mono * w[..., None]
+            acc[..., -1] += w * w * ok
+    cum = np.cumsum(ring, axis=0)[list(scales)]
+    ata = np.zeros(cum.shape[:3] + (6, 6))
+    ata[..., iu[0], iu[1]] = cum[..., : len(iu[0])]
+    ata[..., iu[1], iu[0]] = cum[..., : len(iu[0])]
+    atw = cum[..., len(iu[0]): -1]
+    count = ata[..., 0, 0]
+    ridge = 1e-9 * np.trace(ata, axis1=-2, axis2=-1)[..., None, None] * np.eye(6) + 1e-300 * np.eye(6)
+    x = np.linalg.solve(ata + ridge, atw[..., None])[..., 0]
+    rss = np.maximum(cum[..., -1] - np.einsum("...k,...k", x, atw), 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = rss / np.maximum(count - 6, 1)
+        nrm = normal[None] - x[..., 1:2] * t1[None] - x[..., 2:3] * t2[None]
+        nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+        ok = (count >= 7) & np.isfinite(nrm).all(-1) & np.isfinite(var)
+    score = np.where(ok, np.sqrt(var + x[..., 0] ** 2 + RESIDUAL_FLOOR / unit**2) * unit, np.inf)
+    return nrm, score, ok
+
+
+def grid_orientation(points: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """[R, C, 3] the outward side of the grid surface: (dP/dj x dP/di) (central differences, one-sided at a gap)
+    times the sign of r (beyond the axis the grid is mirrored), the view vector where the grid gives none.
+
+    It orients the fitted normals where the view alone cannot (a cap or a rim seen edge-on, n.V ~ 0)."""
+    def diff(di: int, dj: int) -> np.ndarray:
+        fwd, back = shifted(points, di, dj), shifted(points, -di, -dj)
+        fwd = np.where(np.isfinite(fwd), fwd, points)
+        back = np.where(np.isfinite(back), back, points)
+        return fwd - back
+
+    g = np.cross(diff(0, 1), diff(1, 0))
+    r = np.einsum("...k,...k", points, view)
+    g *= np.where(r < 0, -1.0, 1.0)[..., None]
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    good = np.isfinite(norm) & (norm > 0)
+    return np.where(good, g / np.where(good, norm, 1.0), view)
+
+
+def depth_edge_pixels(range_image: np.ndarray, valid: np.ndarray, depth_jump: float) -> np.ndarray:
+    """[R, C] valid pixels with an 8-neighbour that is missing or whose range differs by more than depth_jump
+    (the grid mesh's occlusion test; columns wrap, rows beyond the image count as missing)."""
+    r = np.where(valid, range_image, np.nan)
+    out = np.zeros(valid.shape, bool)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di or dj:
+                q = shifted(r[..., None], di, dj)[..., 0]
+                with np.errstate(invalid="ignore"):
+                    out |= ~(np.abs(q - r) <= depth_jump)
+    return out & valid
+
+
+def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
+                   config: NormalConfig = NormalConfig()) -> SurfaceNormals:
+    """Crease-aware normals and confidence of grid points [R, C, 3] (NaN where missing), on the outward side of
+    the grid (grid_orientation with `toward` [R, C, 3], the view vectors), with the depth-edge pixels `edge`
+    [R, C] capped in confidence."""
+    cfg = config
+    valid = np.isfinite(points).all(-1)
+    p = np.where(valid[..., None], points, np.nan)
+    toward = grid_orientation(p, np.broadcast_to(toward, p.shape))
+    vec, score, extent, count, ok = candidate_fits(cell_moments(p, cfg.scales), toward, cfg.min_points)
+    # the centred candidates are quadrics (a smooth surface fits one to third order, a crease does not), in the
+    # frame of the smallest centred plane fit
+    rough = np.where(ok[0, 0][..., None], vec[0, 0], np.nan)
+    unit = np.where(ok[0, 0] & (extent[0, 0] > 0), extent[0, 0], 1.0)
+    q_vec, q_score, q_ok = quadric_fits(p, rough, unit, cfg.scales)
+    q_vec = np.where((np.einsum("...k,...k", q_vec, np.broadcast_to(toward, q_vec.shape)) < 0)[..., None],
+                     -q_vec, q_vec)
+    vec[:, 0], score[:, 0], ok[:, 0] = q_vec, q_score, q_ok
+    first = q_score[min(1, len(cfg.scales) - 1)][valid & q_ok[min(1, len(cfg.scales) - 1)]]
+    noise = float(np.median(first)) if first.size else 0.0
+    floor = cfg.noise_sigmas * noise
+    best_one = score[:, 1:].min(axis=1)                                        # [S, R, C]
+    centred_ok = ok[:, 0] & (score[:, 0] <= np.maximum(floor, cfg.smooth_ratio * best_one))
+    # a larger window only while its residual stays that of the smaller one (noise averages out; curvature grows
+    # the residual as k^2 and would bias the normal)
+    centred_ok[1:] &= score[1:, 0] <= cfg.grow_ratio * np.maximum(score[:-1, 0], noise)
+    failed = np.cumsum(ok[:, 0] & ~centred_ok, axis=0) > 0                   # a fit at this scale or below failed
+    centred_ok &= ~failed                                                      # kept up to the first that fails
+    n_centred = np.where(centred_ok.any(axis=0), len(cfg.scales) - np.argmax(centred_ok[::-1], axis=0), 0)
+    # the one-sided choice: the most points among the fits as good as the best one (across all scales)
+    one = score[:, 1:]
+    best = one.min(axis=(0, 1))
+    good = one <= np.maximum(floor, cfg.accept_ratio * best)
+    limit = np.maximum(floor, cfg.accept_ratio * best)
+    with np.errstate(invalid="ignore"):
+        key = np.where(good, count[:, 1:] + 0.5 * (1 - one / np.where(limit > 0, limit, 1.0)), -np.inf)
+    flat = np.argmax(key.reshape(-1, *key.shape[2:]), axis=0)
+    s_one, c_one = flat // 8, flat % 8 + 1
+    s_idx = np.where(n_centred > 0, n_centred - 1, s_one)
+    c_idx = np.where(n_centred > 0, 0, c_one)
+    ii, jj = np.indices(valid.shape)
+    normal = vec[s_idx, c_idx, ii, jj]
+    chosen_score = score[s_idx, c_idx, ii, jj]
+    found = valid & np.isfinite(chosen_score)
+    normal = np.where(found[..., None], normal, np.nan)
+    # confidence: the chosen fit's excess residual over the noise against its window's extent, and the largest
+    # angle to the other candidates of its scale that fit as well as it does
+    excess = np.maximum(chosen_score - floor, 0.0) / np.maximum(cfg.flatness * extent[s_idx, c_idx, ii, jj], 1e-300)
+    same = score[s_idx, :, ii, jj]                                             # [R, C, 9]
+    rival = np.isfinite(same) & (same <= np.maximum(floor, cfg.accept_ratio * chosen_score)[..., None])
+    rival &= (n_centred == 0)[..., None]        # a kept centred fit: every window agreed with it
+    cosang = np.einsum("rck,rcmk->rcm", np.nan_to_num(normal), np.nan_to_num(vec[s_idx, :, ii, jj]))
+    angle = np.degrees(np.arccos(np.clip(np.where(rival, cosang, 1.0), -1.0, 1.0))).max(axis=-1)
+    conf = np.exp(-(excess**2)) * np.exp(-((angle / cfg.agree_deg) ** 2))
+    conf = np.where(edge, np.minimum(conf, cfg.edge_confidence), conf)
+    conf = np.where(found, np.clip(conf, 0.0, 1.0), 0.0)
+    scale_px = np.asarray(cfg.scales)[s_idx]
+    return SurfaceNormals(normals=normal, confidence=conf, centred=found & (n_centred > 0),
+                          scale=np.where(found, scale_px, 0), noise=noise)
