@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import shutil
 import sys
 import time
@@ -63,6 +64,7 @@ class SimLabConfig:
     home_seconds: float = 0.2
     image_rows: int = 64
     image_cols: int = 64
+    range_noise: float = 0.0      # sd (m) of Gaussian range noise along each ray of a scene's range scan
     digitizer_faults: DigitizerFaults = field(default_factory=DigitizerFaults)
     relay_faults: RelayFaults = field(default_factory=RelayFaults)
 
@@ -115,7 +117,7 @@ def parse_sim_config(data: Mapping[str, Any]) -> SimLabConfig:
     }
     out["board_coils"], out["mapping"] = profile_mapping(out["profile"], _table(bank, "profiles", "lamp_bank.profiles"))
     simple = {"allow_non_loopback": bool, "scan_seconds": float, "progress_steps": int, "home_seconds": float,
-              "image_rows": int, "image_cols": int}
+              "image_rows": int, "image_cols": int, "range_noise": float}
     for key in sim:
         if key not in simple:
             raise LabConfigError(f"config sim.{key}: unknown key; valid keys: {', '.join([*simple, 'faults'])}")
@@ -123,6 +125,8 @@ def parse_sim_config(data: Mapping[str, Any]) -> SimLabConfig:
     for key in ("scan_seconds", "progress_steps", "image_rows", "image_cols"):
         if key in out and out[key] <= 0:
             raise LabConfigError(f"config sim.{key}: must be > 0")
+    if "range_noise" in out and not (math.isfinite(out["range_noise"]) and out["range_noise"] >= 0):
+        raise LabConfigError("config sim.range_noise: must be a finite number of metres >= 0")
     if out["modbus_transport"] not in ("tcp", "rtu"):
         raise LabConfigError("config lamp_bank.transport: expected 'tcp' or 'rtu'")
     out["digitizer_faults"] = _faults(DigitizerFaults, _table(faults, "digitizer", "sim.faults.digitizer"),

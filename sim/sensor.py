@@ -1,4 +1,5 @@
-"""The texture camera's sensor model: gain, shot and read noise, clipping, quantisation."""
+"""The sensor models: the texture camera's gain, shot and read noise, clipping, quantisation; the range finder's
+noise along the ray."""
 
 from __future__ import annotations
 
@@ -28,3 +29,14 @@ def expose(radiance: np.ndarray, sensor: SensorConfig, rng: np.random.Generator 
 def clipped(values: np.ndarray, sensor: SensorConfig) -> np.ndarray:
     """Mask of recorded values at (or above) saturation in any channel, [...]."""
     return np.any(np.asarray(values) >= sensor.saturation * (1 - 1e-6), axis=-1)
+
+
+def range_noise(range_image: np.ndarray, sd: float, rng: np.random.Generator | None) -> np.ndarray:
+    """The range image with Gaussian noise of sd metres along each ray (on r: the rays run along -e_r), float32.
+
+    NaN (no hit) stays NaN; sd 0 or rng None returns the range unchanged.
+    """
+    r = np.asarray(range_image, np.float64)
+    if rng is None or sd == 0:
+        return r.astype(np.float32)
+    return (r + sd * rng.standard_normal(r.shape)).astype(np.float32)

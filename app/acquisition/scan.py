@@ -30,7 +30,7 @@ from estimation.planning.planner import PlannerConfig
 
 DEFAULT_LAB = "lab-sim.toml"
 DEFAULT_SCENE = "duck"
-RENDER_DEFAULTS = MappingProxyType({"spp": 16, "bounces": 3, "noise": "default"})
+RENDER_DEFAULTS = MappingProxyType({"spp": 16, "bounces": 3, "noise": "default", "range_noise": 0.0})
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,7 @@ class ScanRequest:
     spp: int | None = None
     bounces: int | None = None
     noise: str | None = None
+    range_noise: float | None = None      # None: the lab's [sim] range_noise
     held_out: tuple[int, ...] | None = None
     planner_config: str | None = None
 
@@ -133,7 +134,7 @@ def _listing(out: Path) -> str:
 def check_request(request: ScanRequest) -> None:
     """The numbers of a request, before anything else: sizes, spp >= 1, bounces >= 0, seed >= 0 (0 is a value)."""
     check_sides(request.rows, request.cols)
-    sim_options(request.spp, request.bounces, request.noise, request.seed)
+    sim_options(request.spp, request.bounces, request.noise, request.seed, request.range_noise)
 
 
 def _only_debris(out: Path) -> bool:
@@ -142,9 +143,10 @@ def _only_debris(out: Path) -> bool:
     return bool(entries) and all(is_temp_file(e) for e in entries)
 
 
-def sim_options(spp: int | None, bounces: int | None, noise: str | None, seed: int | None) -> SimOptions:
+def sim_options(spp: int | None, bounces: int | None, noise: str | None, seed: int | None,
+                range_noise: float | None = None) -> SimOptions:
     """Render options of the simulated digitizer, the defaults filling what was not given."""
-    given = {"spp": spp, "bounces": bounces, "noise": noise}
+    given = {"spp": spp, "bounces": bounces, "noise": noise, "range_noise": range_noise}
     return SimOptions(seed=0 if seed is None else seed,
                       **{k: v if given[k] is None else given[k] for k, v in RENDER_DEFAULTS.items()})
 
@@ -155,11 +157,13 @@ def _prepare_new(request: ScanRequest, clear_debris: bool) -> ScanSetup:
     rig = rig_for(request.rig, request.rows, request.cols)
     if lab.simulated:
         scene = request.scene or DEFAULT_SCENE
-        options: SimOptions | None = sim_options(request.spp, request.bounces, request.noise, request.seed)
+        range_sd = request.range_noise if request.range_noise is not None else lab.sim.range_noise
+        options: SimOptions | None = sim_options(request.spp, request.bounces, request.noise, request.seed, range_sd)
     else:
-        for flag in ("scene", "seed", "spp", "bounces", "noise"):
+        for flag in ("scene", "seed", "spp", "bounces", "noise", "range_noise"):
             if getattr(request, flag) is not None:
-                raise ValueError(f"--{flag} only applies to a simulated lab; {lab.path} drives real hardware")
+                raise ValueError(f"--{flag.replace('_', '-')} only applies to a simulated lab; "
+                                 f"{lab.path} drives real hardware")
         scene, options = None, None
     held = _check_held_out(request.held_out or (), rig)
     name = request.object_name or scene or "object"
@@ -182,8 +186,11 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
              "held-out": (list(request.held_out) if request.held_out is not None else None, session.held_out),
              **{k: (getattr(request, k), render.get(k)) for k in RENDER_DEFAULTS}}
     for flag, (asked, have) in given.items():
+        if flag == "range_noise" and have is None:
+            have = RENDER_DEFAULTS["range_noise"]   # recorded before range noise existed: exact ranges
         if asked is not None and asked != have:
-            raise ValueError(f"--{flag} {asked} differs from the session's recorded {have!r} ({session.path})")
+            raise ValueError(f"--{flag.replace('_', '-')} {asked} differs from the session's recorded {have!r} "
+                             f"({session.path})")
     if request.rig is not None:
         raise ValueError("--rig cannot change on --resume: the session records its rig")
     if lab.simulated and session.scene is None:
@@ -247,7 +254,7 @@ def _create(setup: ScanSetup) -> Session:
 
 def _render_table(options: SimOptions) -> dict:
     """How the simulated digitizer renders: the [render] table and each capture's metadata."""
-    return {"spp": options.spp, "bounces": options.bounces, "noise": options.noise}
+    return options.render_table()
 
 
 def format_summary(session: Session, result: AcquisitionResult) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +15,10 @@ from app.session.store import Session, SessionError
 from estimation.core.rig import RigConfig
 from sim.render import Renderer, RenderSettings
 from sim.scenes import Scene, get_scene
-from sim.sensor import expose
+from sim.sensor import expose, range_noise
+
+# The range scan's noise stream: a spawn key of the session seed, apart from every capture's (seed, key) stream.
+RANGE_NOISE_STREAM = 1
 
 
 @dataclass(frozen=True)
@@ -25,6 +29,7 @@ class SimOptions:
     bounces: int = 3
     noise: str = "default"    # "none" (exact radiance, clipped) or "default" (the rig's sensor model)
     seed: int = 0
+    range_noise: float = 0.0  # sd (m) of Gaussian range noise along each ray; 0 = exact ranges
 
     def __post_init__(self) -> None:
         """Every option checked by the name of its command-line flag; 0 is a value, never "the default"."""
@@ -33,6 +38,13 @@ class SimOptions:
         _check_int("--seed", self.seed, 0, "the random seed of renders and sensor noise")
         if self.noise not in ("none", "default"):
             raise ValueError(f"--noise must be 'none' or 'default', not {self.noise!r}")
+        if (not isinstance(self.range_noise, (int, float)) or isinstance(self.range_noise, bool)
+                or not math.isfinite(self.range_noise) or self.range_noise < 0):
+            raise ValueError(f"--range-noise {self.range_noise!r} is invalid; expected metres >= 0 (0 = exact ranges)")
+
+    def render_table(self) -> dict:
+        """The session's [render] table: how its range and captures were simulated (a resume repeats it)."""
+        return {"spp": self.spp, "bounces": self.bounces, "noise": self.noise, "range_noise": float(self.range_noise)}
 
 
 # The largest seed a session records: session.toml stores it as a TOML (64-bit signed) integer.
@@ -57,6 +69,13 @@ def simulated_capture(renderer: Renderer, lamps: Sequence[int], options: SimOpti
     rad = renderer.capture(lamps, RenderSettings(spp=options.spp, bounces=options.bounces, seed=render_seed))
     rng = None if options.noise == "none" else np.random.default_rng(noise_seed)
     return expose(rad, renderer.rig.sensor, rng)
+
+
+def simulated_range(renderer: Renderer, options: SimOptions) -> np.ndarray:
+    """The range scan [R, C] float32 with the options' range noise (deterministic in the seed)."""
+    seq = np.random.SeedSequence(options.seed, spawn_key=(RANGE_NOISE_STREAM,))
+    rng = np.random.default_rng(seq) if options.range_noise > 0 else None
+    return range_noise(renderer.range_image(), options.range_noise, rng)
 
 
 def parse_lamps(text: str, n_lamps: int) -> list[int]:
@@ -98,9 +117,10 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
 def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOptions, lamps: Sequence[int],
                     held_out: Sequence[int], progress: Callable[[int, int, int], None] | None) -> None:
     """The whole simulated session written into the (new, empty) directory `path`."""
-    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed)
+    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed,
+                             extra={"render": options.render_table()})
     renderer = Renderer(scene, rig)
-    session.write_range(renderer.range_image().astype(np.float32))
+    session.write_range(simulated_range(renderer, options))
     session.write_truth(*renderer.truth())
     session.set_plan(list(lamps))
     if held_out:

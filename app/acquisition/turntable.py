@@ -11,7 +11,7 @@ from collections.abc import Set
 
 import numpy as np
 
-from app.acquisition.simulate import SimOptions, simulated_capture
+from app.acquisition.simulate import SimOptions, simulated_capture, simulated_range
 from estimation.core.rig import RigConfig
 from sim.render import Renderer
 from sim.scenes import SCENE_NAMES, get_scene
@@ -39,8 +39,8 @@ class SimTurntable:
         self.renderer = Renderer(get_scene(scene), rig)
 
     def range_image(self) -> np.ndarray:
-        """The range scan [n_rows, n_cols] float32 (NaN where the ray misses)."""
-        return self.renderer.range_image().astype(np.float32)
+        """The range scan [n_rows, n_cols] float32 (NaN where the ray misses), with the options' range noise."""
+        return simulated_range(self.renderer, self.options)
 
     def texture(self, lamps: Set[int]) -> np.ndarray:
         """The exposed texture scan [n_rows, n_cols, 3] with exactly `lamps` lit."""

@@ -44,6 +44,8 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bounces", type=int, default=3, help="reflections after the first, >= 0; 0 = direct only")
     p.add_argument("--noise", choices=("none", "default"), default="default", help="sensor noise model")
     p.add_argument("--seed", type=int, default=0, help="random seed of renders and sensor noise, >= 0 (default 0)")
+    p.add_argument("--range-noise", type=float, default=0.0,
+                   help="sd in metres of Gaussian range noise along each ray, >= 0 (default 0: exact ranges)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,7 +132,7 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     rig = rig_for(a.rig, a.rows, a.cols)
     lamps = parse_lamps(a.lamps, rig.n_lamps)
     held = parse_lamps(a.held_out, rig.n_lamps) if a.held_out.strip() else []
-    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed)
+    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed, range_noise=a.range_noise)
     total = len(lamps) + len([p for p in held if p not in lamps])
     with ProgressBar(total, f"simulate {a.scene}") as bar:
         session = simulate_session(a.out, a.scene, lamps, rig, opts, held,

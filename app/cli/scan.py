@@ -64,6 +64,8 @@ def _add_render_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spp", type=int, help="simulated lab: indirect paths per pixel, >= 1 (default 16)")
     p.add_argument("--bounces", type=int, help="simulated lab: reflections after the first, >= 0 (default 3)")
     p.add_argument("--noise", choices=("none", "default"), help="simulated lab: sensor noise model (default default)")
+    p.add_argument("--range-noise", type=float, help="simulated lab: sd in metres of Gaussian range noise along each "
+                   "ray, >= 0 (default: the lab's [sim] range_noise)")
 
 
 def add_scan_parser(sub: argparse._SubParsersAction) -> None:
@@ -104,7 +106,7 @@ def cmd_scan(a: argparse.Namespace) -> int:
     """refscan scan: 0 done, 1 a device or step failed (lamps off; --resume continues), 2 bad input."""
     request = scan.ScanRequest(
         out=_out(a), lab=a.lab, resume=a.resume, scene=a.scene, object_name=a.object, rig=a.rig, rows=a.rows,
-        cols=a.cols, seed=a.seed, spp=a.spp, bounces=a.bounces, noise=a.noise,
+        cols=a.cols, seed=a.seed, spp=a.spp, bounces=a.bounces, noise=a.noise, range_noise=a.range_noise,
         held_out=lamp_list(a.held_out) if a.held_out is not None else None, planner_config=a.config)
     setup = scan.prepare(request)
     try:
@@ -135,7 +137,8 @@ def _report_lamps(lamps: LampReadback | None, resume: Path | None) -> None:
 def cmd_sim_lab(a: argparse.Namespace) -> int:
     """refscan sim-lab: the simulated lab with a scene on its turntable, until Ctrl-C."""
     spec = load_lab(a.config)
-    options = scan.sim_options(a.spp, a.bounces, a.noise, a.seed)
+    range_sd = a.range_noise if a.range_noise is not None or spec.sim is None else spec.sim.range_noise
+    options = scan.sim_options(a.spp, a.bounces, a.noise, a.seed, range_sd)
     turntable = SimTurntable(a.scene or scan.DEFAULT_SCENE, rig_for(a.rig, a.rows, a.cols), options)
     print(f"turntable: {turntable.scene} at {turntable.rig.n_rows}x{turntable.rig.n_cols}", flush=True)
     return run_sim_lab(spec, turntable)

@@ -88,7 +88,7 @@ class LabLink:
                 rig: RigConfig | None = None) -> LabLink:
         """Read the lab TOML, start its simulated lab if it is one, connect both devices (all lamps off)."""
         spec = load_lab(lab_path)
-        defaults = SimOptions(**RENDER_DEFAULTS)
+        defaults = SimOptions(**{**RENDER_DEFAULTS, "range_noise": spec.sim.range_noise if spec.sim else 0.0})
         turntable = LazyTurntable(scene, options or defaults) if spec.simulated else None
         stack = contextlib.ExitStack()
         try:
@@ -115,7 +115,7 @@ class LabLink:
     def render_table(self) -> dict:
         """The simulated digitizer's render options, as refscan scan records them ([render], capture meta)."""
         o = self.turntable.options if self.turntable is not None else SimOptions()
-        return {"spp": o.spp, "bounces": o.bounces, "noise": o.noise}
+        return o.render_table()
 
     def lamps_on(self) -> list[int]:
         """Lamps the relay board reports on (read back over the bus)."""
