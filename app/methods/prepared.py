@@ -11,7 +11,7 @@ import numpy as np
 
 from app.methods.savings import shadow_rays_seconds
 from app.session.store import Session
-from estimation.core.fill import fill
+from estimation.core.fill import fill, window_mean_alike
 from estimation.core.normals import NormalConfig
 from estimation.core.observe import Observations, observation_geometry, select_lamps
 from estimation.core.states import (
@@ -187,15 +187,45 @@ def captured_radiance(prep: Prepared) -> tuple[np.ndarray, np.ndarray]:
 def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray, diffuse: np.ndarray,
                   specular: np.ndarray, notes: np.ndarray, window: int, sigma_default: float,
                   ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Per-point estimates and states -> filled parameter maps (3.2) and the packed flags."""
-    rho_d_map, d_new = fill(to_maps(prep, rho_d), state_map(prep, diffuse), prep.surface, window, 0.0)
+    """Per-point estimates and states -> filled parameter maps (3.2) and the packed flags.
+
+    A point whose normal confidence is low (its own observations were divided by an unsure shading term) takes
+    the 3.2 window mean of its confident estimated neighbours instead, where it has any (WINDOW_FILLED); it keeps
+    its own estimate otherwise. Either way its flags carry NOTE_LOW_NORMAL_CONFIDENCE.
+    """
+    low = low_confidence_notes(prep) > 0
+    rho_d_map, d_new = fill_unsure(to_maps(prep, rho_d), state_map(prep, diffuse), prep, low, window, 0.0)
     spec = np.concatenate([rho_s, sigma[:, None]], axis=1)
-    spec_f, s_new = fill(to_maps(prep, spec), state_map(prep, specular), prep.surface, window,
-                         np.array([0, 0, 0, sigma_default]))
+    spec_f, s_new = fill_unsure(to_maps(prep, spec), state_map(prep, specular), prep, low, window,
+                                np.array([0, 0, 0, sigma_default]))
     note_map = np.zeros(prep.surface.size, np.uint32)
     note_map[prep.obs.pixels] = notes | low_confidence_notes(prep)
     flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
     return {"rho_d": rho_d_map, "rho_s": spec_f[..., :3], "sigma": spec_f[..., 3]}, flags
+
+
+# An unsure point is filled only from confident neighbours on its own side of a crease: normals within 10 degrees.
+SAME_FACE_COS = float(np.cos(np.radians(10.0)))
+
+
+def fill_unsure(values: np.ndarray, state: np.ndarray, prep: Prepared, low: np.ndarray, window: int,
+                placeholder: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """fill (3.2), where the estimated points of low normal confidence `low` [N] take the window mean of the
+    confident estimated neighbours on their own face (window_mean_alike) when they have any (WINDOW_FILLED);
+    otherwise they keep their own estimate."""
+    out, new = fill(values, state, prep.surface, window, placeholder)
+    unsure = np.zeros(prep.surface.size, bool)
+    unsure[prep.obs.pixels] = low
+    unsure = unsure.reshape(prep.surface.shape) & (state == ESTIMATED)
+    if not unsure.any():
+        return out, new
+    normals = np.full((prep.surface.size, 3), np.nan)
+    normals[prep.obs.pixels] = prep.obs.normals
+    source = (state == ESTIMATED) & ~unsure
+    mean, has = window_mean_alike(np.where(source[..., None], values, 0.0), source,
+                                  normals.reshape(*prep.surface.shape, 3), window, SAME_FACE_COS)
+    take = unsure & has
+    return np.where(take[..., None], mean, out), np.where(take, WINDOW_FILLED, new).astype(new.dtype)
 
 
 def low_confidence_notes(prep: Prepared) -> np.ndarray:

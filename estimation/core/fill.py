@@ -51,3 +51,23 @@ def fill(values: np.ndarray, state: np.ndarray, surface: np.ndarray, window: int
     out[rest] = placeholder
     out[~surface] = np.nan
     return out, new_state
+
+
+def window_mean_alike(values: np.ndarray, source: np.ndarray, normals: np.ndarray, window: int, min_cos: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of `values` [R, C, K] over the source pixels of each W x W window (wrapping in phi) whose normal
+    [R, C, 3] is within acos(min_cos) of the pixel's own (the same face of a crease); and where any."""
+    half = window // 2
+    n_rows = values.shape[0]
+    nrm = np.nan_to_num(normals)
+    acc = np.zeros(values.shape)
+    count = np.zeros(values.shape[:2])
+    for di in range(-half, window - half):
+        for dj in range(-half, window - half):
+            rows = np.clip(np.arange(n_rows) + di, 0, n_rows - 1)
+            v, s, n = (np.roll(a, -dj, axis=1)[rows] for a in (values, source, nrm))
+            use = s & (np.einsum("...k,...k", n, nrm) >= min_cos)
+            acc += np.where(use[..., None], v, 0.0)
+            count += use
+    has = count > 0
+    return np.where(has[..., None], acc / np.where(has, count, 1.0)[..., None], 0.0), has

@@ -21,6 +21,9 @@ import numpy as np
 DEGENERATE_SPREAD = 1e-4
 # A candidate fit needs this many points off the centre's grid row, and as many off its column (see candidate_fits).
 OFF_LINE_POINTS = 2
+# Degrees of freedom a one-sided fit needs to count as evidence of a crease against the centred quadric: with 3, a
+# residual 4x below the truth happens by chance about 2 % of the time (chi^2_3 / 3 < 1/16); with 1, 20 %.
+TEST_DOF = 3
 # Every fit's residual has this floor (m^2), so that exact planes compare as equal rather than by rounding.
 RESIDUAL_FLOOR = 1e-18
 
@@ -37,6 +40,7 @@ class NormalConfig:
     accept_ratio: float = 1.5             # one-sided fits within this x the best one's residual fit equally well
     agree_deg: float = 6.0                # disagreement of equally good fits at which confidence falls to 1/e
     flatness: float = 0.05                # residual / window extent at which confidence falls to 1/e
+    astray_deg: float = 20.0              # a smooth fit this far from the central-difference normal went wrong
     edge_confidence: float = 0.4          # cap next to a depth edge (the surface beyond is unseen)
     low_confidence: float = 0.5           # below this a pixel is flagged NOTE_LOW_NORMAL_CONFIDENCE
 
@@ -46,7 +50,8 @@ class NormalConfig:
             raise ValueError(f"normals.scales = {self.scales!r}; expected increasing integers >= 1")
         if self.min_points < 4:
             raise ValueError(f"normals.min_points = {self.min_points}; expected >= 4")
-        for name in ("noise_sigmas", "smooth_ratio", "grow_ratio", "accept_ratio", "agree_deg", "flatness"):
+        for name in ("noise_sigmas", "smooth_ratio", "grow_ratio", "accept_ratio", "agree_deg", "flatness",
+                     "astray_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"normals.{name} = {getattr(self, name)}; expected > 0")
         for name in ("edge_confidence", "low_confidence"):
@@ -213,7 +218,7 @@ def quadric_fits(points: np.ndarray, normal: np.ndarray, unit: np.ndarray, scale
 
 def grid_orientation(points: np.ndarray, view: np.ndarray) -> np.ndarray:
     """[R, C, 3] the outward side of the grid surface: (dP/dj x dP/di) (central differences, one-sided at a gap)
-    times the sign of r (beyond the axis the grid is mirrored), the view vector where the grid gives none.
+    times the sign of r (beyond the axis the grid is mirrored), NaN where the grid gives none.
 
     It orients the fitted normals where the view alone cannot (a cap or a rim seen edge-on, n.V ~ 0)."""
     def diff(di: int, dj: int) -> np.ndarray:
@@ -227,7 +232,7 @@ def grid_orientation(points: np.ndarray, view: np.ndarray) -> np.ndarray:
     g *= np.where(r < 0, -1.0, 1.0)[..., None]
     norm = np.linalg.norm(g, axis=-1, keepdims=True)
     good = np.isfinite(norm) & (norm > 0)
-    return np.where(good, g / np.where(good, norm, 1.0), view)
+    return np.where(good, g / np.where(good, norm, 1.0), np.nan)
 
 
 def depth_edge_pixels(range_image: np.ndarray, valid: np.ndarray, depth_jump: float) -> np.ndarray:
@@ -252,7 +257,9 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     cfg = config
     valid = np.isfinite(points).all(-1)
     p = np.where(valid[..., None], points, np.nan)
-    toward = grid_orientation(p, np.broadcast_to(toward, p.shape))
+    view = np.broadcast_to(toward, p.shape)
+    grid = grid_orientation(p, view)
+    toward = np.where(np.isfinite(grid), grid, view)
     vec, score, extent, count, ok = candidate_fits(cell_moments(p, cfg.scales), toward, cfg.min_points)
     # the centred candidates are quadrics (a smooth surface fits one to third order, a crease does not), in the
     # frame of the smallest centred plane fit
@@ -265,7 +272,9 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     first = q_score[min(1, len(cfg.scales) - 1)][valid & q_ok[min(1, len(cfg.scales) - 1)]]
     noise = float(np.median(first)) if first.size else 0.0
     floor = cfg.noise_sigmas * noise
-    best_one = score[:, 1:].min(axis=1)                                        # [S, R, C]
+    # the smooth test weighs only one-sided fits with >= TEST_DOF degrees of freedom: with fewer, a low residual is
+    # chance as often as not (4 points on a curved surface are nearly coplanar)
+    best_one = np.where(count[:, 1:] - 3 >= TEST_DOF, score[:, 1:], np.inf).min(axis=1)     # [S, R, C]
     centred_ok = ok[:, 0] & (score[:, 0] <= np.maximum(floor, cfg.smooth_ratio * best_one))
     # a larger window only while its residual stays that of the smaller one (noise averages out; curvature grows
     # the residual as k^2 and would bias the normal)
@@ -297,7 +306,18 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     rival &= (n_centred == 0)[..., None]        # a kept centred fit: every window agreed with it
     cosang = np.einsum("rck,rcmk->rcm", np.nan_to_num(normal), np.nan_to_num(vec[s_idx, :, ii, jj]))
     angle = np.degrees(np.arccos(np.clip(np.where(rival, cosang, 1.0), -1.0, 1.0))).max(axis=-1)
-    conf = np.exp(-(excess**2)) * np.exp(-((angle / cfg.agree_deg) ** 2))
+    fit_conf = np.exp(-(excess**2))
+    conf = fit_conf * np.exp(-((angle / cfg.agree_deg) ** 2))
+    # a smooth neighbourhood that not even the smallest quadric fits (a part a few pixels across, its normal
+    # turning by tens of degrees from pixel to pixel): the central-difference normal, the most local estimate
+    thin = found & (n_centred == 1) & (fit_conf < cfg.low_confidence) & np.isfinite(grid).all(-1)
+    # a smooth fit far from the central-difference normal went wrong (a window folded over the axis, r ~ 0,
+    # where a row's points run together; a part thinner than the window): the central difference, unsure
+    with np.errstate(invalid="ignore"):
+        astray = (found & (n_centred > 0) & np.isfinite(grid).all(-1)
+                  & (np.einsum("...k,...k", normal, grid) < np.cos(np.radians(cfg.astray_deg))))
+    normal = np.where((thin | astray)[..., None], grid, normal)
+    conf = np.where(astray, 0.0, conf)
     conf = np.where(edge, np.minimum(conf, cfg.edge_confidence), conf)
     conf = np.where(found, np.clip(conf, 0.0, 1.0), 0.0)
     scale_px = np.asarray(cfg.scales)[s_idx]

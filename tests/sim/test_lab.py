@@ -68,12 +68,18 @@ def test_faults_parse_from_config() -> None:
         ({"sim": {"faults": {"digitizer": {"drop_reply": {"times": -5}}}}}, "sim.faults.digitizer.drop_reply.times"),
         ({"sim": {"faults": {"digitizer": {"smoke": {"times": 1}}}}}, "sim.faults.digitizer.smoke"),
         ({"lamp_bank": {"profile": "nope"}}, "lamp_bank.profile"),
+        ({"sim": {"range_noise": -0.001}}, "sim.range_noise"),
     ],
 )
 def test_sim_config_errors_name_the_key(patch: dict, key: str) -> None:
     with pytest.raises(LabConfigError) as err:
         parse_sim_config(patch)
     assert f"config {key}" in str(err.value)
+
+
+def test_range_noise_parses_from_config() -> None:
+    assert parse_sim_config({"sim": {"range_noise": 0.0002}}).range_noise == 0.0002
+    assert parse_sim_config({"sim": {}}).range_noise == 0.0
 
 
 def test_lab_runs_both_devices_over_one_lamp_state(tmp_path: Path) -> None:

@@ -3,7 +3,7 @@
 import numpy as np
 
 from estimation.core.rig import SensorConfig
-from sim.sensor import clipped, expose
+from sim.sensor import clipped, expose, range_noise
 
 
 def test_noise_off_is_exact_below_saturation_and_clips_above():
@@ -26,3 +26,17 @@ def test_quantisation_rounds_to_the_bit_depth():
     s = SensorConfig(full_well=1e12, read_noise=0.0, saturation=1.0, bits=4)
     y = expose(np.linspace(0, 1, 101)[:, None], s, np.random.default_rng(0))
     np.testing.assert_allclose(np.unique(np.round(y * 15, 4)), np.arange(16))
+
+
+def test_range_noise_has_the_given_sd_and_keeps_misses():
+    r = np.full((300, 300), 0.1)
+    r[0, :5] = np.nan
+    y = range_noise(r, 0.0002, np.random.default_rng(0)).astype(np.float64)
+    assert np.isnan(y[0, :5]).all()
+    d = (y - r)[np.isfinite(r)]
+    assert abs(d.std() / 0.0002 - 1) < 0.01 and abs(d.mean()) < 3 * 0.0002 / np.sqrt(d.size)
+
+
+def test_zero_range_noise_is_exact():
+    r = np.array([[0.1, np.nan]])
+    np.testing.assert_array_equal(range_noise(r, 0.0, np.random.default_rng(0)), r.astype(np.float32))

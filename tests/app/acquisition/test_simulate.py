@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.acquisition.simulate import SimOptions, simulate_session
@@ -12,6 +14,7 @@ from app.image_size import ImageSizeError
 from app.session.store import Session
 from estimation.core.rig import RigConfig
 from sim.render import Renderer
+from sim.scenes import get_scene
 
 RIG = RigConfig(n_rows=16, n_cols=16)
 OPTIONS = SimOptions(spp=1, bounces=0, noise="none")
@@ -69,3 +72,19 @@ def test_cli_simulate_out_of_memory_is_one_line_exit_2_and_leaves_nothing(tmp_pa
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and err[-1].startswith("refscan: error: simulating 16x16 ran out of memory")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_range_noise_is_applied_recorded_and_repeatable(tmp_path: Path) -> None:
+    noisy = dataclasses.replace(OPTIONS, range_noise=0.0002)
+    a = simulate_session(tmp_path / "a", "sphere", [5], RIG, noisy)
+    b = simulate_session(tmp_path / "b", "sphere", [5], RIG, noisy)
+    exact = Renderer(get_scene("sphere"), RIG).range_image()
+    d = a.read_range() - exact
+    assert a.manifest["render"]["range_noise"] == 0.0002
+    np.testing.assert_array_equal(a.read_range(), b.read_range())
+    assert 0.0001 < np.nanstd(d) < 0.0003 and np.array_equal(np.isnan(d), np.isnan(exact))
+
+
+def test_a_negative_range_noise_is_refused() -> None:
+    with pytest.raises(ValueError, match="--range-noise"):
+        SimOptions(range_noise=-0.001)

@@ -19,7 +19,7 @@ from app.session.store import Session
 
 ROOT = Path(__file__).resolve().parents[3]
 SCAN_ARGS = ["--scene", "vase", "--rows", "32", "--cols", "32", "--seed", "7", "--spp", "2", "--bounces", "1",
-             "--held-out", "29"]
+             "--held-out", "29", "--range-noise", "0.0002"]
 KILL_POINTS = [("session_created", 1), ("range_scanned", 1), ("lamp_on", 2), ("capture_stored", 4)]
 
 
@@ -162,6 +162,17 @@ def test_resume_with_a_different_seed_is_refused(reference: Path, tmp_path: Path
     code = main(["scan", "--resume", str(copy), "--seed", "8"])
     err = capsys.readouterr().err
     assert code == 2 and "--seed 8 differs from the session's recorded 7" in err
+
+
+def test_resume_with_a_different_range_noise_is_refused(reference: Path, tmp_path: Path, capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    code = main(["scan", "--resume", str(copy), "--range-noise", "0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--range-noise 0.0 differs from the session's recorded 0.0002" in err
+
+
+def test_the_range_noise_is_recorded(reference: Path) -> None:
+    assert Session.open(reference).manifest["render"]["range_noise"] == 0.0002
 
 
 def test_scene_with_a_real_lab_is_refused(tmp_path: Path, capsys) -> None:
