@@ -24,6 +24,9 @@ OFF_LINE_POINTS = 2
 # Degrees of freedom a one-sided fit needs to count as evidence of a crease against the centred quadric: with 3, a
 # residual 4x below the truth happens by chance about 2 % of the time (chi^2_3 / 3 < 1/16); with 1, 20 %.
 TEST_DOF = 3
+# Columns "run together" near the axis where a row's step between columns is below this share of the step between
+# rows: the windows there are thin strips and their fits ill-posed; the central difference is used (unsure).
+AXIS_RATIO = 0.1
 # Every fit's residual has this floor (m^2), so that exact planes compare as equal rather than by rounding.
 RESIDUAL_FLOOR = 1e-18
 
@@ -216,6 +219,19 @@ def quadric_fits(points: np.ndarray, normal: np.ndarray, unit: np.ndarray, scale
     return nrm, score, ok
 
 
+def axis_pixels(points: np.ndarray) -> np.ndarray:
+    """[R, C] pixels whose columns run together: the step to the neighbouring columns is below AXIS_RATIO of the
+    step to the neighbouring rows (a surface point near the axis, r ~ 0, where the grid's windows degenerate)."""
+    def step(di: int, dj: int) -> np.ndarray:
+        fwd, back = shifted(points, di, dj), shifted(points, -di, -dj)
+        fwd = np.where(np.isfinite(fwd), fwd, points)
+        back = np.where(np.isfinite(back), back, points)
+        return np.linalg.norm(fwd - back, axis=-1)
+
+    with np.errstate(invalid="ignore"):
+        return step(0, 1) < AXIS_RATIO * step(1, 0)
+
+
 def grid_orientation(points: np.ndarray, view: np.ndarray) -> np.ndarray:
     """[R, C, 3] the outward side of the grid surface: (dP/dj x dP/di) (central differences, one-sided at a gap)
     times the sign of r (beyond the axis the grid is mirrored), NaN where the grid gives none.
@@ -250,10 +266,12 @@ def depth_edge_pixels(range_image: np.ndarray, valid: np.ndarray, depth_jump: fl
 
 
 def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
-                   config: NormalConfig = NormalConfig()) -> SurfaceNormals:
+                   config: NormalConfig = NormalConfig(), fallback: np.ndarray | None = None) -> SurfaceNormals:
     """Crease-aware normals and confidence of grid points [R, C, 3] (NaN where missing), on the outward side of
     the grid (grid_orientation with `toward` [R, C, 3], the view vectors), with the depth-edge pixels `edge`
-    [R, C] capped in confidence."""
+    [R, C] capped in confidence. Where the fits are ill-posed (near the axis, a part thinner than the smallest
+    window, a smooth fit astray from the grid) the normal is `fallback` [R, C, 3] where finite (range_to_mesh
+    passes the grid mesh's area-weighted vertex normals), else the central difference, at confidence 0."""
     cfg = config
     valid = np.isfinite(points).all(-1)
     p = np.where(valid[..., None], points, np.nan)
@@ -316,8 +334,10 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     with np.errstate(invalid="ignore"):
         astray = (found & (n_centred > 0) & np.isfinite(grid).all(-1)
                   & (np.einsum("...k,...k", normal, grid) < np.cos(np.radians(cfg.astray_deg))))
-    normal = np.where((thin | astray)[..., None], grid, normal)
-    conf = np.where(astray, 0.0, conf)
+    near_axis = found & axis_pixels(p) & np.isfinite(grid).all(-1)
+    backup = grid if fallback is None else np.where(np.isfinite(fallback).all(-1)[..., None], fallback, grid)
+    normal = np.where((thin | astray | near_axis)[..., None], backup, normal)
+    conf = np.where(thin | astray | near_axis, 0.0, conf)
     conf = np.where(edge, np.minimum(conf, cfg.edge_confidence), conf)
     conf = np.where(found, np.clip(conf, 0.0, 1.0), 0.0)
     scale_px = np.asarray(cfg.scales)[s_idx]

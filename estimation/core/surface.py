@@ -182,9 +182,11 @@ def range_to_mesh(range_image: np.ndarray, rig: RigConfig, depth_jump: float | N
     pixel_vertex[vertex_pixel] = np.arange(len(vertex_pixel))
     vertices = xyz.reshape(-1, 3)[vertex_pixel]
     faces = face_the_camera(vertices, pixel_vertex[tris], view_vectors(rig).reshape(-1, 3)[tris].sum(axis=1))
-    est = crease_normals(xyz, view_vectors(rig), depth_edge_pixels(r, valid, jump),
-                         config=normals or NormalConfig())
     ring = vertex_normals(vertices, faces)
+    ring_grid = np.full(xyz.shape, np.nan)
+    ring_grid.reshape(-1, 3)[vertex_pixel] = ring
+    est = crease_normals(xyz, view_vectors(rig), depth_edge_pixels(r, valid, jump),
+                         config=normals or NormalConfig(), fallback=ring_grid)
     fitted = est.normals.reshape(-1, 3)[vertex_pixel]
     use = np.isfinite(ring).all(axis=1) & np.isfinite(fitted).all(axis=1)
     return GridMesh(vertices=vertices, faces=faces, normals=np.where(use[:, None], fitted, ring),

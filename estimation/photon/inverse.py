@@ -35,6 +35,7 @@ from functools import partial
 import numpy as np
 
 from estimation.core.config_table import EstimationConfigError, check_values, config_from_table
+from estimation.core.normals import NormalConfig
 from estimation.core.observe import T_BOTH, T_DIFF, Observations
 from estimation.core.rig import SensorConfig
 from estimation.core.states import (
@@ -257,6 +258,13 @@ def fill_lobes(spec: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: 
         return row_fill(spec, source, pixels, shape, cfg.row_min_sources)
     return neighbour_fill(spec, source, pixels, shape, cfg.row_min_sources, cfg.lobe_fill_nearest,
                           cfg.lobe_fill_rows)
+
+
+def confident_normals(obs: Observations) -> np.ndarray:
+    """[N] points whose normal confidence is at least NormalConfig's low_confidence (all where not estimated)."""
+    if obs.normal_confidence is None:
+        return np.ones(len(obs.pixels), bool)
+    return obs.normal_confidence >= NormalConfig().low_confidence
 
 
 def lobe_prior(params: Params, measured: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
@@ -534,7 +542,9 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     no_lobe = ~kept & (fit.n_obs >= 2) & near_mirror
     source = kept | no_lobe
     spec = np.concatenate([fit.ks, fit.sigma[:, None]], axis=1)
-    interp, filled = fill_lobes(spec, kept, pixels, shape, cfg)
+    # a lobe measured where the normal is unsure (normals.py) stays the point's own but does not spread: one odd
+    # lobe there sets the fill of every unmeasured neighbour in its rows
+    interp, filled = fill_lobes(spec, kept & confident_normals(obs), pixels, shape, cfg)
     kd_c, chi2_c = diffuse_given_lobe(t, current[0], current[1], s_of(current[1]))
     sg_f = np.where(filled, interp[:, 3], current[1])
     kd_r, chi2_r = diffuse_given_lobe(t, np.where(filled[:, None], interp[:, :3], current[0]), sg_f, s_of(sg_f))
