@@ -24,8 +24,8 @@ OFF_LINE_POINTS = 2
 # Degrees of freedom a one-sided fit needs to count as evidence of a crease against the centred quadric: with 3, a
 # residual 4x below the truth happens by chance about 2 % of the time (chi^2_3 / 3 < 1/16); with 1, 20 %.
 TEST_DOF = 3
-# Columns "run together" near the axis where a row's step between columns is below this share of the step between
-# rows: the windows there are thin strips and their fits ill-posed; the central difference is used (unsure).
+# Columns "run together" where a row's step between columns is below this share of the step between rows (near the
+# axis, or a cap seen edge-on): the windows are thin strips; where their fit is unsure too, the fallback is used.
 AXIS_RATIO = 0.1
 # Every fit's residual has this floor (m^2), so that exact planes compare as equal rather than by rounding.
 RESIDUAL_FLOOR = 1e-18
@@ -221,15 +221,15 @@ def quadric_fits(points: np.ndarray, normal: np.ndarray, unit: np.ndarray, scale
 
 def axis_pixels(points: np.ndarray) -> np.ndarray:
     """[R, C] pixels whose columns run together: the step to the neighbouring columns is below AXIS_RATIO of the
-    step to the neighbouring rows (a surface point near the axis, r ~ 0, where the grid's windows degenerate)."""
+    rows' step (a surface point near the axis, r ~ 0, or a cap seen edge-on: the grid's windows are thin strips)."""
     def step(di: int, dj: int) -> np.ndarray:
         fwd, back = shifted(points, di, dj), shifted(points, -di, -dj)
         fwd = np.where(np.isfinite(fwd), fwd, points)
         back = np.where(np.isfinite(back), back, points)
-        return np.linalg.norm(fwd - back, axis=-1)
+        return fwd - back
 
     with np.errstate(invalid="ignore"):
-        return step(0, 1) < AXIS_RATIO * step(1, 0)
+        return np.linalg.norm(step(0, 1), axis=-1) < AXIS_RATIO * np.linalg.norm(step(1, 0), axis=-1)
 
 
 def grid_orientation(points: np.ndarray, view: np.ndarray) -> np.ndarray:
@@ -326,18 +326,27 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     angle = np.degrees(np.arccos(np.clip(np.where(rival, cosang, 1.0), -1.0, 1.0))).max(axis=-1)
     fit_conf = np.exp(-(excess**2))
     conf = fit_conf * np.exp(-((angle / cfg.agree_deg) ** 2))
-    # a smooth neighbourhood that not even the smallest quadric fits (a part a few pixels across, its normal
-    # turning by tens of degrees from pixel to pixel): the central-difference normal, the most local estimate
-    thin = found & (n_centred == 1) & (fit_conf < cfg.low_confidence) & np.isfinite(grid).all(-1)
-    # a smooth fit far from the central-difference normal went wrong (a window folded over the axis, r ~ 0,
-    # where a row's points run together; a part thinner than the window): the central difference, unsure
+    # where the fits are ill-posed the fallback takes over, at confidence 0: the grid mesh's vertex normal (its
+    # triangles respect the depth jumps) or, without one, the central difference away from depth edges
+    has_grid = np.isfinite(grid).all(-1)
+    if fallback is None:
+        backup, backup_ok = grid, has_grid & ~edge
+    else:
+        given = np.isfinite(fallback).all(-1)
+        backup, backup_ok = np.where(given[..., None], fallback, grid), given | (has_grid & ~edge)
+    # no candidate fits (a part a few pixels across whose normal turns by tens of degrees from pixel to pixel,
+    # the far side of a thin fin at a depth edge)
+    nofit = found & (fit_conf < cfg.low_confidence)
+    # a smooth fit far from the central-difference normal went wrong (a window folded over the axis; not next to
+    # a depth edge, where the central difference reaches across the edge)
     with np.errstate(invalid="ignore"):
-        astray = (found & (n_centred > 0) & np.isfinite(grid).all(-1)
+        astray = (found & ~edge & (n_centred > 0) & has_grid
                   & (np.einsum("...k,...k", normal, grid) < np.cos(np.radians(cfg.astray_deg))))
-    near_axis = found & axis_pixels(p) & np.isfinite(grid).all(-1)
-    backup = grid if fallback is None else np.where(np.isfinite(fallback).all(-1)[..., None], fallback, grid)
-    normal = np.where((thin | astray | near_axis)[..., None], backup, normal)
-    conf = np.where(thin | astray | near_axis, 0.0, conf)
+    # columns running together (near the axis, a cap seen edge-on) with an unsure fit
+    near_axis = found & axis_pixels(p) & (conf < cfg.low_confidence)
+    use = (nofit | astray | near_axis) & backup_ok
+    normal = np.where(use[..., None], backup, normal)
+    conf = np.where(use, 0.0, conf)
     conf = np.where(edge, np.minimum(conf, cfg.edge_confidence), conf)
     conf = np.where(found, np.clip(conf, 0.0, 1.0), 0.0)
     scale_px = np.asarray(cfg.scales)[s_idx]
