@@ -12,6 +12,7 @@ keeps the centred (unbiased) fit.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,11 +94,11 @@ def shifted(points: np.ndarray, di: int, dj: int) -> np.ndarray:
 
 
 def cell_moments(points: np.ndarray, scales: tuple[int, ...]) -> np.ndarray:
-    """[S, 3, 3, R, C, 10] moments (1, d, d d^T upper) of the offsets d = P(i+di, j+dj) - P(i, j) per window cell
+    """[S, 3, 3, 10, R, C] moments (1, d, d d^T upper) of the offsets d = P(i+di, j+dj) - P(i, j) per window cell
     (sign of di, sign of dj) over the windows max(|di|, |dj|) <= k of each scale k; NaN points count for nothing."""
     n_rows, n_cols = points.shape[:2]
     kmax = max(scales)
-    ring = np.zeros((kmax + 1, 3, 3, n_rows, n_cols, 10))
+    ring = np.zeros((kmax + 1, 3, 3, 10, n_rows, n_cols))
     for di in range(-kmax, kmax + 1):
         for dj in range(-kmax, kmax + 1):
             d = shifted(points, di, dj) - points
@@ -105,17 +106,17 @@ def cell_moments(points: np.ndarray, scales: tuple[int, ...]) -> np.ndarray:
             d = np.where(ok[..., None], d, 0.0)
             x, y, z = d[..., 0], d[..., 1], d[..., 2]
             m = ring[max(abs(di), abs(dj)), int(np.sign(di)) + 1, int(np.sign(dj)) + 1]
-            m[..., 0] += ok
+            m[0] += ok
             for c, v in enumerate((x, y, z, x * x, x * y, x * z, y * y, y * z, z * z), start=1):
-                m[..., c] += v
-    cum = np.cumsum(ring, axis=0)
-    return cum[list(scales)]
+                m[c] += v
+    np.cumsum(ring, axis=0, out=ring)
+    return ring[list(scales)]
 
 
-def smallest_eigen(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Eigenvalues (largest, middle, smallest) and the unit eigenvector of the smallest of symmetric 3x3 matrices
-    given as [..., 6] (xx, xy, xz, yy, yz, zz), in closed form (Smith 1961), vectorised."""
-    a00, a01, a02, a11, a12, a22 = (cov[..., k] for k in range(6))
+def smallest_eigen(a00: np.ndarray, a01: np.ndarray, a02: np.ndarray, a11: np.ndarray, a12: np.ndarray,
+                   a22: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (largest, middle, smallest) and the unit eigenvector [..., 3] of the smallest of symmetric 3x3
+    matrices given by their entries, in closed form (Smith 1961), vectorised."""
     q = (a00 + a11 + a22) / 3
     p1 = a01**2 + a02**2 + a12**2
     p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2 * p1
@@ -128,14 +129,22 @@ def smallest_eigen(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     l1 = q + 2 * p * np.cos(phi)
     l3 = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
     l2 = 3 * q - l1 - l3
-    rows = np.stack([np.stack([a00 - l3, a01, a02], -1), np.stack([a01, a11 - l3, a12], -1),
-                     np.stack([a02, a12, a22 - l3], -1)], -2)
-    crosses = np.stack([np.cross(rows[..., 0, :], rows[..., 1, :]), np.cross(rows[..., 0, :], rows[..., 2, :]),
-                        np.cross(rows[..., 1, :], rows[..., 2, :])], -2)
-    size = np.einsum("...ij,...ij->...i", crosses, crosses)
-    best = np.take_along_axis(crosses, np.argmax(size, -1)[..., None, None], -2)[..., 0, :]
-    norm = np.linalg.norm(best, axis=-1, keepdims=True)
-    vec = np.where(norm > 0, best / np.where(norm > 0, norm, 1.0), np.nan)
+    # the eigenvector: the longest cross product of two rows of A - l3 I
+    r0, r1, r2 = (a00 - l3, a01, a02), (a01, a11 - l3, a12), (a02, a12, a22 - l3)
+
+    def cross(u: tuple, v: tuple) -> tuple:
+        return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+    best = cross(r0, r1)
+    size = best[0] ** 2 + best[1] ** 2 + best[2] ** 2
+    for other in (cross(r0, r2), cross(r1, r2)):
+        s2 = other[0] ** 2 + other[1] ** 2 + other[2] ** 2
+        take = s2 > size
+        best = tuple(np.where(take, o, b) for o, b in zip(other, best, strict=True))
+        size = np.where(take, s2, size)
+    norm = np.sqrt(size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vec = np.stack([np.where(norm > 0, c / norm, np.nan) for c in best], -1)
     return l1, l2, np.maximum(l3, 0.0), vec
 
 
@@ -144,22 +153,24 @@ def candidate_fits(moments: np.ndarray, toward: np.ndarray, min_points: int
     """Plane fits of the 9 candidates per scale: normals [S, 9, R, C, 3] facing `toward` [R, C, 3], the score
     sqrt(unbiased residual variance + centre distance^2) [S, 9, R, C] (inf where no fit), the extent sqrt(middle
     eigenvalue), the point counts, and whether each fit exists."""
-    cand = np.stack([moments[:, list(r)][:, :, list(c)].sum(axis=(1, 2)) for r, c in _CANDIDATES], 1)
+    def cells(rows: tuple[int, ...], cols: tuple[int, ...], channel: slice | int) -> np.ndarray:
+        return functools.reduce(np.add, [moments[:, a, b, channel] for a in rows for b in cols])
+
+    cand = np.stack([cells(r, c, slice(None)) for r, c in _CANDIDATES], 1)
     # points off the centre's row and off its column: one grid row (or column) alone lies in a plane through
     # the axis (or across it) whatever the surface, so a fit needs both
-    m0 = moments[..., 0]
-    off_row = np.stack([m0[:, [i for i in r if i != 1]][:, :, list(c)].sum(axis=(1, 2)) for r, c in _CANDIDATES], 1)
-    off_col = np.stack([m0[:, list(r)][:, :, [j for j in c if j != 1]].sum(axis=(1, 2)) for r, c in _CANDIDATES], 1)
-    n = cand[..., 0]
+    off_row = np.stack([cells(tuple(i for i in r if i != 1), c, 0) for r, c in _CANDIDATES], 1)
+    off_col = np.stack([cells(r, tuple(j for j in c if j != 1), 0) for r, c in _CANDIDATES], 1)
+    n = cand[:, :, 0]
     ns = np.where(n > 0, n, 1.0)
-    mean = cand[..., 1:4] / ns[..., None]
-    second = cand[..., 4:10] / ns[..., None]
-    mx, my, mz = mean[..., 0], mean[..., 1], mean[..., 2]
-    cov = second - np.stack([mx * mx, mx * my, mx * mz, my * my, my * mz, mz * mz], -1)
-    l1, l2, l3, vec = smallest_eigen(cov)
-    flip = np.einsum("...k,...k", vec, np.broadcast_to(toward, vec.shape)) < 0
+    mx, my, mz = (cand[:, :, k] / ns for k in (1, 2, 3))
+    sxx, sxy, sxz, syy, syz, szz = (cand[:, :, k] / ns for k in range(4, 10))
+    l1, l2, l3, vec = smallest_eigen(sxx - mx * mx, sxy - mx * my, sxz - mx * mz, syy - my * my, syz - my * mz,
+                                     szz - mz * mz)
+    t = np.broadcast_to(toward, vec.shape)
+    flip = (vec[..., 0] * t[..., 0] + vec[..., 1] * t[..., 1] + vec[..., 2] * t[..., 2]) < 0
     vec = np.where(flip[..., None], -vec, vec)
-    off = np.einsum("...k,...k", vec, mean)
+    off = vec[..., 0] * mx + vec[..., 1] * my + vec[..., 2] * mz
     with np.errstate(invalid="ignore", divide="ignore"):
         var = l3 * n / np.maximum(n - 3, 1)
         ok = ((n >= min_points) & (l2 > DEGENERATE_SPREAD * l1) & np.isfinite(vec).all(-1)
@@ -185,27 +196,34 @@ def quadric_fits(points: np.ndarray, normal: np.ndarray, unit: np.ndarray, scale
     n_rows, n_cols = points.shape[:2]
     kmax = max(scales)
     iu = np.triu_indices(6)
-    ring = np.zeros((kmax + 1, n_rows, n_cols, len(iu[0]) + 7))
+    n_pairs = len(iu[0])
+    ring = np.zeros((kmax + 1, n_pairs + 7, n_rows, n_cols))
     t1, t2 = tangent_frames(normal)
     inv = 1.0 / unit
+    has_frame = np.isfinite(normal).all(-1)
     for di in range(-kmax, kmax + 1):
         for dj in range(-kmax, kmax + 1):
             d = shifted(points, di, dj) - points
-            ok = np.isfinite(d).all(-1) & np.isfinite(normal).all(-1)
+            ok = np.isfinite(d).all(-1) & has_frame
             d = np.where(ok[..., None], d, 0.0)
-            u = np.einsum("...k,...k", d, t1) * inv
-            v = np.einsum("...k,...k", d, t2) * inv
-            w = np.einsum("...k,...k", d, normal) * inv
-            mono = np.stack([ok.astype(np.float64), u, v, u * u, u * v, v * v], -1) * ok[..., None]
+            u = (d[..., 0] * t1[..., 0] + d[..., 1] * t1[..., 1] + d[..., 2] * t1[..., 2]) * inv
+            v = (d[..., 0] * t2[..., 0] + d[..., 1] * t2[..., 1] + d[..., 2] * t2[..., 2]) * inv
+            w = (d[..., 0] * normal[..., 0] + d[..., 1] * normal[..., 1] + d[..., 2] * normal[..., 2]) * inv
+            okf = ok.astype(np.float64)
+            u, v, w = np.where(ok, u, 0.0), np.where(ok, v, 0.0), np.where(ok, w, 0.0)
+            mono = (okf, u, v, u * u, u * v, v * v)
             acc = ring[max(abs(di), abs(dj))]
-            acc[..., : len(iu[0])] += mono[..., iu[0]] * mono[..., iu[1]]
-            acc[..., len(iu[0]): -1] += mono * w[..., None]
-            acc[..., -1] += w * w * ok
-    cum = np.cumsum(ring, axis=0)[list(scales)]
+            for k, (a, b) in enumerate(zip(iu[0], iu[1], strict=True)):
+                acc[k] += mono[a] * mono[b]
+            for k in range(6):
+                acc[n_pairs + k] += mono[k] * w
+            acc[-1] += w * w
+    np.cumsum(ring, axis=0, out=ring)
+    cum = np.moveaxis(ring[list(scales)], 1, -1)
     ata = np.zeros(cum.shape[:3] + (6, 6))
-    ata[..., iu[0], iu[1]] = cum[..., : len(iu[0])]
-    ata[..., iu[1], iu[0]] = cum[..., : len(iu[0])]
-    atw = cum[..., len(iu[0]): -1]
+    ata[..., iu[0], iu[1]] = cum[..., :n_pairs]
+    ata[..., iu[1], iu[0]] = cum[..., :n_pairs]
+    atw = cum[..., n_pairs:-1]
     count = ata[..., 0, 0]
     ridge = 1e-9 * np.trace(ata, axis1=-2, axis2=-1)[..., None, None] * np.eye(6) + 1e-300 * np.eye(6)
     x = np.linalg.solve(ata + ridge, atw[..., None])[..., 0]
