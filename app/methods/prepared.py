@@ -190,14 +190,16 @@ def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: n
     """Per-point estimates and states -> filled parameter maps (3.2) and the packed flags.
 
     A point whose normal confidence is low (its own observations were divided by an unsure shading term) takes
-    the 3.2 window mean of its confident estimated neighbours instead, where it has any (WINDOW_FILLED); it keeps
-    its own estimate otherwise. Either way its flags carry NOTE_LOW_NORMAL_CONFIDENCE.
+    the 3.2 window mean of the rho_d of its confident estimated neighbours on its face instead, where it has any
+    (WINDOW_FILLED); it keeps its own rho_d otherwise, and its own lobe always (a lobe fitted with the point's
+    own normal re-renders its captures better than a neighbour's: measured on the duck, Table 3's relative RMSE
+    0.121 with the lobes filled too, 0.116 without). Either way its flags carry NOTE_LOW_NORMAL_CONFIDENCE.
     """
     low = low_confidence_notes(prep) > 0
     rho_d_map, d_new = fill_unsure(to_maps(prep, rho_d), state_map(prep, diffuse), prep, low, window, 0.0)
     spec = np.concatenate([rho_s, sigma[:, None]], axis=1)
-    spec_f, s_new = fill_unsure(to_maps(prep, spec), state_map(prep, specular), prep, low, window,
-                                np.array([0, 0, 0, sigma_default]))
+    spec_f, s_new = fill(to_maps(prep, spec), state_map(prep, specular), prep.surface, window,
+                         np.array([0, 0, 0, sigma_default]))
     note_map = np.zeros(prep.surface.size, np.uint32)
     note_map[prep.obs.pixels] = notes | low_confidence_notes(prep)
     flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))

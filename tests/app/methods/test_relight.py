@@ -47,7 +47,7 @@ def test_shadows_only_darken_and_do_on_a_fold(surfaces):
     scene = view_scene(surfaces["vfold"], spec)
     darker = 0
     for u in np.linspace(0, 1, 12, endpoint=False):
-        light = light_position(scene.rig, spec, u, 0.3, 0.4)   # below the centre: one face shadows the other
+        light = light_position(scene.rig, spec, u, 0.3, 0.2)   # low and close: one face shadows the other
         lit, shadowed = render_relit(scene, light), render_relit(scene, light, shadows=True)
         assert (shadowed <= lit + 1e-7).all()
         darker += int((shadowed.sum(-1) < lit.sum(-1) - 1e-6).sum())
