@@ -37,6 +37,7 @@ from estimation.core.metrics import heldout_errors
 from estimation.core.states import (
     ESTIMATED,
     NO_SURFACE,
+    NOTE_NAMES,
     diffuse_state,
     overall_state,
     specular_state,
@@ -231,6 +232,14 @@ def find_key(data: object, key: str, path: str = "") -> list[tuple[str, object]]
     return out
 
 
+def note_shares(flags: np.ndarray) -> list[float]:
+    """Share of surface pixels with each note of NOTE_NAMES set, in its order."""
+    flags = np.asarray(flags, np.uint32)
+    surface = overall_state(flags) != NO_SURFACE
+    n = max(1, int(surface.sum()))
+    return [float(((flags & bit) > 0)[surface].sum() / n) for bit in NOTE_NAMES]
+
+
 def markdown(session: Session, results: list[MethodResult], held: dict[str, dict], figs: dict[str, str],
              notes: dict[str, str]) -> str:
     """The report text."""
@@ -262,6 +271,11 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
                     "method s", "total s"], rows), "",
             "rho_d / rho_s, sigma estimated: share of surface pixels whose parameters come from their own "
             "observations (the rest are filled from neighbours, 3.2, or flagged not estimable).", ""]
+    out += ["## Notes in the flags", "",
+            "Share of surface pixels whose flags carry each note (bits 16 and up, estimation/core/states.py; low "
+            "normal confidence: docs/geometry.md).", "",
+            _table(["method"] + list(NOTE_NAMES.values()),
+                   [[r.name] + [_fmt(share, pct=True) for share in note_shares(r.flags)] for r in results]), ""]
     common = next((r.report.extra["table3"] for r in results if r.name == "photon" and r.report.extra.get("table3")),
                   None)
     if common:
