@@ -110,3 +110,18 @@ def test_spikes_holes_and_a_ridge_give_finite_normals_flagged_where_unsure():
     low = NormalConfig().low_confidence
     assert all(sn.confidence[i, j] < low for i, j in spikes)
     assert (sn.confidence[5:35, 22] < low).all()
+
+
+def test_a_cap_near_the_axis_gets_the_fallback_normal_unsure():
+    # every column of the top rows hits the same few points near the axis: the windows are thin strips
+    rig = RigConfig(n_rows=32, n_cols=32)
+    z = (np.arange(32) + 0.5) * 0.3 / 32
+    r = np.repeat(np.clip((0.25 - z) * 2, 1e-4, 0.1)[:, None], 32, axis=1)
+    r[z > 0.25] = np.nan
+    pts = pixel_to_xyz(rig, r)
+    fallback = np.broadcast_to([0.0, 0.0, 1.0], pts.shape)
+    valid = np.isfinite(r)
+    sn = crease_normals(pts, view_vectors(rig), depth_edge_pixels(r, valid, rig.depth_jump), fallback=fallback)
+    assert np.isfinite(sn.normals[valid]).all()
+    used = (sn.normals[..., 2] == 1.0) & valid
+    assert used.any() and (sn.confidence[used] == 0).all()
