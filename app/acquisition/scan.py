@@ -51,6 +51,8 @@ class ScanRequest:
     noise: str | None = None
     held_out: tuple[int, ...] | None = None
     planner_config: str | None = None
+    operator: str | None = None
+    notes: str | None = None
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,8 @@ class ScanSetup:
     session: Session | None
     clear_debris: bool = False
     planner_path: str | None = None
+    operator: str | None = None     # a new session's operator; on resume, who runs this run (logged as resumed_by)
+    notes: str | None = None
 
 
 def prepare(request: ScanRequest) -> ScanSetup:
@@ -164,7 +168,8 @@ def _prepare_new(request: ScanRequest, clear_debris: bool) -> ScanSetup:
     held = _check_held_out(request.held_out or (), rig)
     name = request.object_name or scene or "object"
     return ScanSetup(Path(request.out), lab, rig, scene, name, options, held,
-                     load_planner_config(request.planner_config), None, clear_debris, request.planner_config)
+                     load_planner_config(request.planner_config), None, clear_debris, request.planner_config,
+                     request.operator, request.notes)
 
 
 def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
@@ -186,11 +191,14 @@ def _prepare_resume(request: ScanRequest, session: Session) -> ScanSetup:
             raise ValueError(f"--{flag} {asked} differs from the session's recorded {have!r} ({session.path})")
     if request.rig is not None:
         raise ValueError("--rig cannot change on --resume: the session records its rig")
+    if request.notes is not None:
+        raise ValueError("--notes are recorded when a session is created; they cannot be given on --resume")
     if lab.simulated and session.scene is None:
         raise SessionError(f"session {session.path}: recorded without a scene; it cannot resume in a simulated lab")
     planner_path = request.planner_config or acq.get("planner_config")
     return ScanSetup(session.path, lab, session.rig, session.scene, session.object_name, options,
-                     tuple(session.held_out), load_planner_config(planner_path), session, planner_path=planner_path)
+                     tuple(session.held_out), load_planner_config(planner_path), session, planner_path=planner_path,
+                     operator=request.operator)
 
 
 def _recorded_options(session: Session, render: dict) -> SimOptions:
@@ -221,6 +229,8 @@ def run(setup: ScanSetup, events: EventSink | None = None, abort: threading.Even
         try:
             with devices:
                 session = setup.session or _create(setup)
+                if setup.session is not None and setup.operator:
+                    session.log("resumed_by", operator=setup.operator)
                 if turntable is not None and not (session.path / TRUTH).is_file():
                     session.write_truth(*turntable.truth())
                 meta = _render_table(setup.options) if setup.options else {}
@@ -242,7 +252,7 @@ def _create(setup: ScanSetup) -> Session:
         extra["render"] = _render_table(setup.options)
     return Session.create(setup.out, setup.rig, setup.object_name, scene=setup.scene,
                           seed=setup.options.seed if setup.options else None, held_out=list(setup.held_out or ()),
-                          extra=extra, overwrite=setup.clear_debris)
+                          extra=extra, operator=setup.operator, notes=setup.notes, overwrite=setup.clear_debris)
 
 
 def _render_table(options: SimOptions) -> dict:

@@ -75,7 +75,8 @@ def parse_lamps(text: str, n_lamps: int) -> list[int]:
 
 def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig: RigConfig,
                      options: SimOptions, held_out: Sequence[int] = (),
-                     progress: Callable[[int, int, int], None] | None = None) -> Session:
+                     progress: Callable[[int, int, int], None] | None = None, *, operator: str | None = None,
+                     notes: str | None = None) -> Session:
     """Render range, truth and one capture per lamp of a built-in scene into a new session at `out`.
 
     The session is built in a hidden temp directory beside `out` and renamed to `out` when complete, so a failure
@@ -88,7 +89,7 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
         raise SessionError(f"session {out}: a non-empty directory (or a file) already exists; choose another --out")
     try:
         with atomic_dir(out) as tmp:
-            _render_session(tmp, scene, rig, options, lamps, held_out, progress)
+            _render_session(tmp, scene, rig, options, lamps, held_out, progress, operator=operator, notes=notes)
     except MemoryError:
         raise ImageSizeError(f"simulating {rig.n_rows}x{rig.n_cols} ran out of memory; nothing was written to {out}:"
                              " choose a smaller --rows/--cols") from None
@@ -96,9 +97,11 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
 
 
 def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOptions, lamps: Sequence[int],
-                    held_out: Sequence[int], progress: Callable[[int, int, int], None] | None) -> None:
+                    held_out: Sequence[int], progress: Callable[[int, int, int], None] | None, *,
+                    operator: str | None, notes: str | None) -> None:
     """The whole simulated session written into the (new, empty) directory `path`."""
-    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed)
+    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed, operator=operator,
+                             notes=notes)
     renderer = Renderer(scene, rig)
     session.write_range(renderer.range_image().astype(np.float32))
     session.write_truth(*renderer.truth())

@@ -57,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lamps", default="all", help="'all' or a comma list such as 0,5,11")
     p.add_argument("--held-out", default="", help="extra lamps captured but not used for estimation")
     p.add_argument("--out", required=True, help="new session directory")
+    scan_cli.add_provenance_args(p)
     _add_sim_args(p)
 
     p = sub.add_parser("info", help="print what a recorded session holds")
@@ -134,7 +135,8 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     total = len(lamps) + len([p for p in held if p not in lamps])
     with ProgressBar(total, f"simulate {a.scene}") as bar:
         session = simulate_session(a.out, a.scene, lamps, rig, opts, held,
-                                   progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"))
+                                   progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"), operator=a.operator,
+                                   notes=a.notes)
     print(f"wrote session {session.path} ({rig.n_rows}x{rig.n_cols}, {total} captures)")
     return 0
 
@@ -142,7 +144,9 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 def format_info(info: dict) -> str:
     """Session summary lines."""
     rows = [
-        ("session", info["path"]), ("object", info["object"]), ("created", info["created"]),
+        ("session", info["path"]), ("id", info["id"] or "- (recorded before ids)"), ("object", info["object"]),
+        ("operator", info["operator"] or "-"), ("notes", " ".join(info["notes"].split()) or "-"),
+        ("created", info["created"]),
         ("software", f"refscan {info['software_version']} (format {info['format_version']})"),
         ("size", "x".join(map(str, info["size"]))),
         ("scene", info["scene"] or "-"),
@@ -150,6 +154,7 @@ def format_info(info: dict) -> str:
         ("planned", ",".join(map(str, info["planned"])) or "-"),
         ("captured", f"{len(info['captured'])}: " + (",".join(map(str, info["captured"])) or "-")),
         ("held out", ",".join(map(str, info["held_out"])) or "-"),
+        ("damaged", ",".join(map(str, info["damaged"])) or "-"),
         ("missing", ",".join(map(str, info["missing"])) or "-"),
         ("truth", "yes" if info["truth"] else "no"),
         ("results", ",".join(info["results"]) or "-"),

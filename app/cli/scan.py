@@ -80,7 +80,14 @@ def add_scan_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", help="name of the scanned object (default: the scene's name)")
     p.add_argument("--held-out", help="extra lamps captured for checking, not for estimation (comma list)")
     p.add_argument("--config", help="estimation TOML whose [planner] plans the lamps (default configs/estimation.toml)")
+    add_provenance_args(p)
     _add_render_args(p)
+
+
+def add_provenance_args(p: argparse.ArgumentParser) -> None:
+    """Who records a new session and why (recorded in session.toml's [session] with the session's unique id)."""
+    p.add_argument("--operator", help="who runs the session (recorded; on --resume, logged as who resumed it)")
+    p.add_argument("--notes", help="free-text notes on the session (recorded when it is created)")
 
 
 def add_sim_lab_parser(sub: argparse._SubParsersAction) -> None:
@@ -105,7 +112,8 @@ def cmd_scan(a: argparse.Namespace) -> int:
     request = scan.ScanRequest(
         out=_out(a), lab=a.lab, resume=a.resume, scene=a.scene, object_name=a.object, rig=a.rig, rows=a.rows,
         cols=a.cols, seed=a.seed, spp=a.spp, bounces=a.bounces, noise=a.noise,
-        held_out=lamp_list(a.held_out) if a.held_out is not None else None, planner_config=a.config)
+        held_out=lamp_list(a.held_out) if a.held_out is not None else None, planner_config=a.config,
+        operator=a.operator, notes=a.notes)
     setup = scan.prepare(request)
     try:
         with interrupts():

@@ -231,8 +231,9 @@ class Controller(QObject):
 
     # ------------------------------------------------------------ session
 
-    def new_session(self, name: str, rig_path: str, rows: int, cols: int, out: str) -> None:
-        """Create a session folder (recording the lab it is scanned in), then open it."""
+    def new_session(self, name: str, rig_path: str, rows: int, cols: int, out: str, operator: str = "",
+                    notes: str = "") -> None:
+        """Create a session folder (recording the lab it is scanned in, the operator and notes), then open it."""
         if not out:
             self.error("new session: choose an output folder")
             return
@@ -247,7 +248,8 @@ class Controller(QObject):
                 if link.simulated:
                     extra["render"] = link.render_table()
             s = Session.create(out, rig, name or "object", scene=table.scene if table else None,
-                               seed=table.options.seed if table else None, extra=extra)
+                               seed=table.options.seed if table else None, extra=extra,
+                               operator=operator or None, notes=notes or None)
             if link is not None:
                 link.use_session(s)
             return s.path

@@ -47,7 +47,8 @@ class Snapshot:
         """Object, scene and size in a few words."""
         i = self.info
         scene = f", scene {i['scene']}" if i.get("scene") else ""
-        return f"{i['object']}{scene}, {i['size'][0]} x {i['size'][1]}"
+        operator = f", operator {i['operator']}" if i.get("operator") else ""
+        return f"{i['object']}{scene}, {i['size'][0]} x {i['size'][1]}{operator}"
 
 
 def open_session(path: str | Path) -> Session:

@@ -12,6 +12,7 @@ from PySide6.QtWidgets import (
     QLineEdit,
     QListWidget,
     QListWidgetItem,
+    QPlainTextEdit,
     QPushButton,
     QSpinBox,
     QVBoxLayout,
@@ -35,7 +36,8 @@ def _browse_row(edit: QLineEdit, pick) -> QHBoxLayout:
 class SessionPanel(QGroupBox):
     """New (object, rig config, size, output folder) or Open (a session folder); the checklist below."""
 
-    new_requested = Signal(str, str, int, int, str)   # object name, rig config ("" = default), rows, cols, folder
+    # object name, rig config ("" = default), rows, cols, folder, operator, notes
+    new_requested = Signal(str, str, int, int, str, str, str)
     open_requested = Signal(str)
 
     def __init__(self, rig_path: str, parent: QWidget | None = None) -> None:
@@ -49,6 +51,11 @@ class SessionPanel(QGroupBox):
             s.setValue(0)
         self.out_edit = QLineEdit()
         self.out_edit.setPlaceholderText("new, empty folder")
+        self.operator_edit = QLineEdit()
+        self.operator_edit.setPlaceholderText("who runs the session")
+        self.notes_edit = QPlainTextEdit()
+        self.notes_edit.setPlaceholderText("notes on the object and the session (recorded in session.toml)")
+        self.notes_edit.setMaximumHeight(60)
         self.new_button = QPushButton("New session")
         self.new_button.clicked.connect(self._new)
         self.open_edit = QLineEdit()
@@ -76,6 +83,8 @@ class SessionPanel(QGroupBox):
         size.addStretch(1)
         form.addRow("rows x cols", size)
         form.addRow("output folder", _browse_row(self.out_edit, self._pick_out))
+        form.addRow("operator", self.operator_edit)
+        form.addRow("notes", self.notes_edit)
         open_row = _browse_row(self.open_edit, self._pick_open)
         open_row.addWidget(self.open_button)
         box = QVBoxLayout(self)
@@ -108,7 +117,8 @@ class SessionPanel(QGroupBox):
     def _new(self) -> None:
         """Ask for a new session with the form's values."""
         self.new_requested.emit(self.object_edit.text().strip(), self.rig_edit.text().strip(),
-                                self.rows_spin.value(), self.cols_spin.value(), self.out_edit.text().strip())
+                                self.rows_spin.value(), self.cols_spin.value(), self.out_edit.text().strip(),
+                                self.operator_edit.text().strip(), self.notes_edit.toPlainText().strip())
 
     def show_steps(self, path: str, summary: str, steps: list[Step]) -> None:
         """Show the open session and which of its steps are done."""

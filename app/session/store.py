@@ -15,6 +15,7 @@ import os
 import re
 import time
 import tomllib
+import uuid
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
@@ -201,14 +202,14 @@ class Session:
     @classmethod
     def create(cls, path: str | Path, rig: RigConfig, object_name: str, *, scene: str | None = None,
                seed: int | None = None, held_out: list[int] | None = None, extra: dict | None = None,
-               overwrite: bool = False) -> Session:
+               operator: str | None = None, notes: str | None = None, overwrite: bool = False) -> Session:
         """Start a new session; a non-empty directory is refused, or with overwrite moved aside (never deleted).
 
-        Everything given here (held-out lamps and extra tables included) is in the first session.toml, so a run
-        killed right after creating the session resumes with all of it.
+        Everything given here (held-out lamps, operator, notes and extra tables included) is in the first
+        session.toml, with a fresh unique id, so a run killed right after creating the session resumes with all of it.
         """
         path = Path(path)
-        meta = _new_session_table(path, object_name, scene, seed)
+        meta = _new_session_table(path, object_name, scene, seed, operator, notes)
         extra = _check_extra(path, extra)
         lamps = {} if not held_out else {"held_out": {"lamps": _check_lamps(
             lambda m: SessionError(f"session {path}: {m}"), "held_out.lamps", held_out, rig.n_lamps)}}
@@ -253,6 +254,21 @@ class Session:
     def object_name(self) -> str:
         """The scanned object's name."""
         return self._data["session"]["object"]
+
+    @property
+    def id(self) -> str | None:
+        """The session's unique id (a UUID), or None for a session written before ids were recorded."""
+        return self._data["session"].get("id")
+
+    @property
+    def operator(self) -> str | None:
+        """Who ran the session, if recorded."""
+        return self._data["session"].get("operator")
+
+    @property
+    def notes(self) -> str:
+        """The operator's notes on the session ('' when none)."""
+        return self._data["session"].get("notes", "")
 
     @property
     def created(self) -> str:
@@ -516,7 +532,10 @@ class Session:
         captured = [p for p in self.captured_lamps() if p not in self._damaged]
         return {
             "path": str(self._path),
+            "id": s.get("id"),
             "object": s["object"],
+            "operator": s.get("operator"),
+            "notes": s.get("notes", ""),
             "created": s["created"],
             "software_version": s["software_version"],
             "format_version": s["format_version"],
@@ -733,12 +752,21 @@ def _strip_path(e: ExrError, file: Path) -> str:
     return text[len(prefix):] if text.startswith(prefix) else text
 
 
-def _new_session_table(path: Path, object_name: str, scene: str | None, seed: int | None) -> dict:
-    """The [session] table of a new session, checking the arguments."""
+def _new_session_table(path: Path, object_name: str, scene: str | None, seed: int | None,
+                       operator: str | None = None, notes: str | None = None) -> dict:
+    """The [session] table of a new session (with a fresh unique id), checking the arguments."""
     if not isinstance(object_name, str) or not object_name.strip():
         raise SessionError(f"session {path}: object name must be a non-empty string, got {object_name!r}")
-    meta: dict = {"format_version": FORMAT_VERSION, "object": object_name, "created": utc_now(),
-                  "software_version": software_version()}
+    if operator is not None and (not isinstance(operator, str) or not operator.strip() or "\n" in operator):
+        raise SessionError(f"session {path}: operator must be a non-empty one-line string, got {operator!r}")
+    if notes is not None and not isinstance(notes, str):
+        raise SessionError(f"session {path}: notes must be a string, got {notes!r}")
+    meta: dict = {"format_version": FORMAT_VERSION, "id": str(uuid.uuid4()), "object": object_name,
+                  "created": utc_now(), "software_version": software_version()}
+    if operator is not None:
+        meta["operator"] = operator.strip()
+    if notes:
+        meta["notes"] = notes
     if scene is not None:
         if not isinstance(scene, str):
             raise SessionError(f"session {path}: scene must be a string, got {scene!r}")
@@ -821,8 +849,9 @@ def _validate_manifest(path: Path, data: dict) -> RigConfig:
     for key in ("object", "created", "software_version"):
         if not isinstance(s.get(key), str):
             raise err(f"session.{key} = {s.get(key)!r} is invalid; expected a string")
-    if "scene" in s and not isinstance(s["scene"], str):
-        raise err(f"session.scene = {s['scene']!r} is invalid; expected a string")
+    for key in ("scene", "id", "operator", "notes"):
+        if key in s and not isinstance(s[key], str):
+            raise err(f"session.{key} = {s[key]!r} is invalid; expected a string")
     if "seed" in s and not _is_int(s["seed"]):
         raise err(f"session.seed = {s['seed']!r} is invalid; expected an integer")
     if not isinstance(data.get("rig"), dict):

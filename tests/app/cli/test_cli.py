@@ -170,3 +170,13 @@ def test_sim_lab_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
 def test_bench_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
     code, out, err = run(capsys, "bench", *bad)
     assert code == 2 and err.count("\n") == 1 and named in err and out == ""
+
+
+def test_simulate_records_operator_and_notes_and_info_shows_them(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert run(capsys, "simulate", "--scene", "sphere", "--lamps", "5", "--out", str(out), "--rows", "8", "--cols",
+               "8", "--bounces", "0", "--operator", "R. Mori", "--notes", "test piece")[0] == 0
+    code, text, _ = run(capsys, "info", str(out), "--json")
+    info = json.loads(text)
+    assert code == 0 and (info["operator"], info["notes"]) == ("R. Mori", "test piece") and len(info["id"]) == 36
+    assert "operator: R. Mori" in run(capsys, "info", str(out))[1]

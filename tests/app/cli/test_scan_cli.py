@@ -164,6 +164,27 @@ def test_resume_with_a_different_seed_is_refused(reference: Path, tmp_path: Path
     assert code == 2 and "--seed 8 differs from the session's recorded 7" in err
 
 
+def test_a_scan_records_its_operator_and_notes_and_a_resume_logs_who_resumed(lab_toml: Path, tmp_path: Path,
+                                                                            capsys) -> None:
+    out = tmp_path / "s"
+    args = ["--scene", "sphere", "--rows", "16", "--cols", "16", "--spp", "1", "--bounces", "0"]
+    assert main(["scan", "--lab", str(lab_toml), "--out", str(out), "--operator", "K. Ito", "--notes", "run 1",
+                 *args]) == 0
+    s = Session.open(out)
+    assert (s.operator, s.notes) == ("K. Ito", "run 1") and s.id
+    assert main(["scan", "--resume", str(out), "--operator", "M. Sato"]) == 0
+    assert Session.open(out).read_log()[-1]["event"] == "acquisition_finished"
+    assert [r["operator"] for r in Session.open(out).read_log() if r["event"] == "resumed_by"] == ["M. Sato"]
+    assert Session.open(out).operator == "K. Ito"                           # the session's own record stays
+
+
+def test_notes_on_resume_are_refused(reference: Path, tmp_path: Path, capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    code = main(["scan", "--resume", str(copy), "--notes", "later"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "--notes are recorded when a session is created" in err
+
+
 def test_scene_with_a_real_lab_is_refused(tmp_path: Path, capsys) -> None:
     code = main(["scan", "--lab", str(CONFIGS / "lab-example.toml"), "--scene", "vase", "--out", str(tmp_path / "s")])
     assert code == 2 and "--scene only applies to a simulated lab" in capsys.readouterr().err

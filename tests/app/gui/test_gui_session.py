@@ -137,3 +137,13 @@ def test_a_damaged_capture_opens_as_not_done_and_the_capture_button_takes_it_aga
     assert Session.open(tmp_path / "s", verify=True).pending_lamps() == []
     assert [p.name.split(".damaged-")[0] for p in file.parent.glob("*.damaged-*")] == [file.name]
     assert w.views.session.step_done("captures") and w.views.messages.kind != "error", w.views.messages.text
+
+
+def test_a_session_created_in_the_gui_records_operator_notes_and_id(qtbot, make_lab, make_window, idle, tmp_path):
+    w = make_window(make_lab())
+    w.views.session.operator_edit.setText("Y. Abe")
+    w.views.session.notes_edit.setPlainText("white glove\nturntable cleaned")
+    new_session(qtbot, w, idle, tmp_path / "s")
+    s = Session.open(tmp_path / "s", require_range=False)
+    assert (s.operator, s.notes) == ("Y. Abe", "white glove\nturntable cleaned") and len(s.id) == 36
+    assert "operator Y. Abe" in w.views.session.path_label.text()

@@ -421,3 +421,33 @@ def test_a_bad_held_out_lamp_at_creation_is_refused_before_anything_is_written(t
     with pytest.raises(SessionError, match="held_out.lamps"):
         Session.create(tmp_path / "s", rig, "spot", held_out=[rig.n_lamps])
     assert not (tmp_path / "s").exists()
+
+
+def test_a_new_session_records_a_unique_id_operator_and_notes(tmp_path, rig):
+    a = Session.create(tmp_path / "a", rig, "spot", operator="A. Tanaka", notes="glossy side up\nsecond try")
+    b = Session.create(tmp_path / "b", rig, "spot")
+    opened = Session.open(tmp_path / "a", require_range=False)
+    assert re.fullmatch(r"[0-9a-f]{8}-[0-9a-f]{4}-4[0-9a-f]{3}-[89ab][0-9a-f]{3}-[0-9a-f]{12}", opened.id)
+    assert opened.id == a.id != b.id
+    assert (opened.operator, opened.notes) == ("A. Tanaka", "glossy side up\nsecond try")
+    assert (b.operator, b.notes) == (None, "")
+
+
+def test_a_session_written_before_ids_opens_without_one(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    text = (s.path / "session.toml").read_text()
+    (s.path / "session.toml").write_text(re.sub(r'^id = ".*"\n', "", text, flags=re.M))
+    old = Session.open(s.path)
+    assert old.id is None and old.info()["id"] is None and old.operator is None
+
+
+def test_an_operator_spanning_lines_is_refused(tmp_path, rig):
+    with pytest.raises(SessionError, match="operator must be a non-empty one-line string"):
+        Session.create(tmp_path / "s", rig, "spot", operator="a\nb")
+
+
+def test_a_recorded_operator_that_is_not_a_string_is_named(tmp_path, rig):
+    s = _session(tmp_path, rig)
+    _edit_manifest(s.path, 'object = "spot"', 'object = "spot"\noperator = 7')
+    with pytest.raises(SessionError, match="session.operator = 7 is invalid"):
+        Session.open(s.path)
