@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("app", "drivers", "estimation", "sim")
+PACKAGES = ("app", "drivers", "estimation", "sim", "refscan")
 
 # (importer prefix, imported prefix) pairs that must not occur. A prefix matches a module and everything in it.
 FORBIDDEN = (
@@ -21,6 +21,9 @@ FORBIDDEN = (
     ("app.methods", "app.acquisition"), ("app.methods", "app.quality"),
     ("app.acquisition", "app.methods"), ("app.acquisition", "app.quality"),
     ("app.session", "app.cli"), ("app.acquisition", "app.cli"), ("app.methods", "app.cli"), ("app.quality", "app.cli"),
+    # refscan is the public API over the program: it imports the others; none of them imports it
+    ("app", "refscan"), ("drivers", "refscan"), ("estimation", "refscan"), ("sim", "refscan"),
+    ("refscan", "app.gui"), ("refscan", "app.cli"), ("refscan", "drivers"),
 )
 # sim sees only estimation's geometry and reflectance model.
 SIM_MAY_IMPORT = ("estimation.core",)
@@ -83,7 +86,7 @@ def imports_of(path: Path, known: set[str], root: Path = ROOT) -> list[Import]:
 
 
 def project_files(root: Path = ROOT) -> list[Path]:
-    """Every Python file of the four top-level packages."""
+    """Every Python file of the top-level packages."""
     return sorted(p for pkg in PACKAGES for p in (root / pkg).rglob("*.py"))
 
 
@@ -119,7 +122,8 @@ def test_every_import_points_the_way_the_house_allows():
 def test_the_checker_sees_every_package():
     names = {module_name(p) for p in project_files()}
     for expected in ("app.session.store", "app.acquisition.run", "app.methods.pipeline", "app.quality.report",
-                     "app.cli.main", "app.gui.controller", "estimation.core.rig", "sim.render", "drivers.lamp_bank"):
+                     "app.cli.main", "app.gui.controller", "estimation.core.rig", "sim.render", "drivers.lamp_bank",
+                     "refscan"):
         assert expected in names
 
 
@@ -132,6 +136,7 @@ def test_the_checker_sees_every_package():
     ("app/methods/extra.py", "from app.acquisition.run import acquire\n", "app.methods must not import "
                                                                             "app.acquisition"),
     ("app/quality/extra.py", "from app.gui import launch\n", "only app.cli and app.gui import the GUI"),
+    ("app/methods/extra.py", "import refscan\n", "app must not import refscan"),
     ("app/quality/extra.py", "def f():\n    from app.methods import pipeline\n", "needs a '# lazy: why'"),
 ])
 def test_a_forbidden_import_is_named(tmp_path, where, code, rule):

@@ -20,7 +20,7 @@ def pyproject() -> dict:
 
 
 def test_the_package_list_names_every_package_of_the_tree():
-    tree = {".".join(p.parent.relative_to(ROOT).parts) for top in ("app", "drivers", "estimation", "sim")
+    tree = {".".join(p.parent.relative_to(ROOT).parts) for top in ("app", "drivers", "estimation", "sim", "refscan")
             for p in (ROOT / top).rglob("__init__.py")}
     listed = set(pyproject()["tool"]["setuptools"]["packages"])
     assert listed - {"app.default_configs"} == tree
@@ -49,4 +49,5 @@ def test_the_wheel_carries_every_package_and_the_spot_mesh(wheel):
         if pkg != "app.default_configs":
             assert pkg.replace(".", "/") + "/__init__.py" in names
     assert "sim/data/spot/spot_triangulated.obj" in names
+    assert "refscan/py.typed" in names                      # the public API is typed (PEP 561)
     assert not any(n.startswith("tests/") for n in names)

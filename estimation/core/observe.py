@@ -186,3 +186,34 @@ def observation_geometry(
         irradiance=gains[:, None] / d2, cos_d=cos_d, theta_r=theta_r, shadowed=shadowed, cls=cls,
         interior=faces_per_vertex[vid] == 6, shadow_rays=n_rays, shadows_skipped=not shadows,
     )
+
+
+def observations_from_arrays(
+    points: np.ndarray, normals: np.ndarray, view: np.ndarray, lamp_positions: np.ndarray, *,
+    intensity: float | np.ndarray = 1.0, shadowed: np.ndarray | None = None, reliable: np.ndarray | None = None,
+    theta_th1: float, theta_th2: float,
+) -> Observations:
+    """Eqs. 2-4 for N points of any rig: points, unit normals, unit view vectors [N, 3], lamp_positions [P, N, 3]
+    (each lamp where it stood when the point was imaged), intensity [P] or a scalar, shadowed [P, N] (None: no
+    shadows), reliable [N] (points whose normal may be trusted, refscan's grid-interior points; None: all), class
+    thresholds in radians. The same quantities observation_geometry computes for refscan's rig."""
+    points, normals, view = (np.asarray(a, np.float64) for a in (points, normals, view))
+    pos = np.asarray(lamp_positions, np.float64)
+    n_p, n = pos.shape[0], len(points)
+    if points.shape != (n, 3) or normals.shape != (n, 3) or view.shape != (n, 3) or pos.shape != (n_p, n, 3):
+        raise ValueError(f"points, normals, view must be [N, 3] and lamp_positions [P, N, 3]; got {points.shape}, "
+                         f"{normals.shape}, {view.shape}, {pos.shape}")
+    shadow = np.zeros((n_p, n), bool) if shadowed is None else np.asarray(shadowed, bool)
+    if shadow.shape != (n_p, n):
+        raise ValueError(f"shadowed must be [P, N] = {(n_p, n)}; got {shadow.shape}")
+    gains = np.broadcast_to(np.asarray(intensity, np.float32), (n_p,))
+    d2, _, cos_d, theta_r = lamp_block_geometry(pos, *(a.astype(np.float32) for a in (points, normals, view)))
+    cos_v = dot(normals, view)
+    eq2 = (cos_v[None] > 0) & (cos_d > 0)
+    return Observations(
+        pixels=np.arange(n, dtype=np.int64), points=points, normals=normals, view=view, cos_v=cos_v,
+        lamps=np.arange(n_p, dtype=np.int64), irradiance=gains[:, None] / d2, cos_d=cos_d, theta_r=theta_r,
+        shadowed=shadow & eq2, cls=pixel_classes(eq2 & ~shadow, theta_r, theta_th1, theta_th2),
+        interior=np.ones(n, bool) if reliable is None else np.asarray(reliable, bool).reshape(n), shadow_rays=0,
+        shadows_skipped=shadowed is None,
+    )
