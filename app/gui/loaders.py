@@ -104,9 +104,48 @@ def plan_view_data(path: str | Path, cfg: PlannerConfig) -> PlanPair | None:
     return PlanPair(outcome, replan(outcome, s.plan, cfg))
 
 
+# The step of the acquisition each log.jsonl event belongs to (docs/acquisition.md, "Log"); others: "session".
+LOG_STEPS = {
+    "range_scanned": "range", "range_reused": "range", "plan": "plan", "plan_reused": "plan", "plan_edited": "plan",
+    "lamp_on": "capture", "texture_scanned": "capture", "capture_stored": "capture", "lamp_off": "capture",
+    "capture_retry": "capture", "captures_reused": "capture", "capture_set_aside": "capture",
+    "acquisition_started": "run", "acquisition_finished": "run", "acquisition_aborted": "run",
+    "acquisition_failed": "run", "driver": "device",
+}
+SHORT_HASH = 8          # hex digits of a sha256 a log line shows (enough to tell captures apart by eye)
+LIST_ITEMS = 8          # items of a list a log line shows before "... (n more)"
+
+
 def log_text(record: dict) -> tuple[str, bool]:
-    """A log.jsonl record as one line, and whether it is a fault."""
-    fields = ", ".join(f"{k}={v}" for k, v in record.items() if k not in ("t", "event"))
-    event = record.get("event", "?")
+    """A log.jsonl record as one readable line (time, step, lamp, what happened; short hashes), and whether it is a
+    fault."""
+    event = str(record.get("event", "?"))
+    lamp = f"lamp {record['lamp']}" if "lamp" in record else ""
+    if "k" in record and "n" in record:
+        lamp += f" ({record['k']} of {record['n']})"
+    fields = ", ".join(_log_field(k, v) for k, v in record.items() if k not in ("t", "event", "lamp", "k", "n"))
     fault = "fail" in event or "error" in event or record.get("level") in ("warning", "error")
-    return f"{record.get('t', '')[11:19]} [session log] {event}{': ' + fields if fields else ''}", fault
+    what = event.replace("_", " ") + (f": {fields}" if fields else "")
+    return f"{str(record.get('t', ''))[11:19]}  {LOG_STEPS.get(event, 'session'):<8} {lamp:<14} {what}", fault
+
+
+def _log_field(key: str, value: object) -> str:
+    """'seconds 0.0549' -> 'in 0.055 s', 'scan_s 0.05' -> 'scan 0.05 s', others 'name value'."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and (key == "seconds" or key.endswith("_s")):
+        return f"{'in' if key == 'seconds' else key[:-2].replace('_', ' ')} {value:.3g} s"
+    return f"{key.replace('_', ' ')} {_log_value(key, value)}"
+
+
+def _log_value(key: str, value: object) -> str:
+    """One field of a log record as a reader wants it: a sha256 shortened, a float rounded, a long list cut."""
+    if isinstance(value, str) and "sha256" in key and len(value) == 64:
+        return value[:SHORT_HASH]
+    if isinstance(value, float):
+        return f"{value:.3g}"
+    if isinstance(value, list) and len(value) > LIST_ITEMS:
+        return f"{', '.join(map(str, value[:LIST_ITEMS]))} ... ({len(value) - LIST_ITEMS} more)"
+    if isinstance(value, list):
+        return ", ".join(map(str, value)) or "none"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} {_log_value(k, v)}" for k, v in value.items()) + "}"
+    return str(value)

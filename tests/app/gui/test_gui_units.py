@@ -74,4 +74,21 @@ def test_a_torn_log_line_shows_in_the_session_log_as_a_warning(tmp_path):
     with open(s.path / "log.jsonl", "a") as f:
         f.write('{"t": "2026-12-18T16:00:00.000Z", "ev')
     text, fault = log_text(s.read_log()[-1])
-    assert fault and "log_torn_line" in text and "line 2 was torn" in text
+    assert fault and "log torn line" in text and "line 2 was torn" in text
+
+
+def test_a_log_record_reads_as_time_step_lamp_and_a_short_hash():
+    record = {"t": "2026-12-18T16:31:30.714Z", "event": "capture_stored", "lamp": 17, "k": 3, "n": 12,
+              "sha256": "eeb949941c05f2a5d0a9c1f1cfd1d6c95c8e6b1aa1e1f0f02c3e0a1b2c3d4e5f"}
+    text, fault = log_text(record)
+    assert text.split() == ["16:31:30", "capture", "lamp", "17", "(3", "of", "12)", "capture", "stored:", "sha256",
+                            "eeb94994"]
+    assert not fault
+
+
+def test_log_times_read_in_seconds_and_long_lists_are_cut():
+    text, _ = log_text({"t": "2026-12-18T16:31:30.714Z", "event": "lamp_off", "lamp": 3, "seconds": 0.07141,
+                        "scan_s": 0.05371})
+    assert "lamp off: in 0.0714 s, scan 0.0537 s" in text
+    text, _ = log_text({"t": "2026-12-18T16:31:31.000Z", "event": "plan", "selected": list(range(20))})
+    assert "plan" in text.split()[1] and "selected 0, 1, 2, 3, 4, 5, 6, 7 ... (12 more)" in text
