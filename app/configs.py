@@ -120,3 +120,26 @@ def _a(kind: str) -> str:
 def _one_line(exc: Exception) -> str:
     """An exception's text on one line."""
     return " ".join(str(exc).split())
+
+
+def config_comments(path: str | Path) -> dict[str, dict[str, str]]:
+    """The documentation a config file carries for its keys: {table: {key: its '#' comment}}, a comment continued
+    on the following comment-only lines included (the shipped configs document every knob this way)."""
+    out: dict[str, dict[str, str]] = {}
+    table, last = "", None
+    for raw in Path(path).read_text(encoding="utf-8").splitlines():
+        line = raw.strip()
+        if line.startswith("[") and line.endswith("]"):
+            table, last = line.strip("[] "), None
+        elif line.startswith("#"):
+            if last is not None and raw[:1].isspace():             # an indented comment continues the last key's
+                out[table][last] += " " + line.lstrip("# ").strip()
+            else:
+                last = None
+        elif "=" in line:
+            key, _, rest = line.partition("=")
+            last = key.strip()
+            out.setdefault(table, {})[last] = rest.partition("#")[2].strip() if "#" in rest else ""
+        else:
+            last = None
+    return out

@@ -3,6 +3,7 @@ is a one-line error naming it (exit 2 through the CLI), a file of the wrong kind
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 import re
 from pathlib import Path
@@ -237,3 +238,16 @@ def test_rig_for_refuses_a_zero_or_negative_size_naming_the_flag(rows, cols, fla
 def test_rig_for_refuses_a_size_beyond_the_machines_memory():
     with pytest.raises(ImageSizeError, match="needs about"):
         rig_for(None, 100_000, 100_000)
+
+
+def test_every_shipped_estimation_knob_is_documented_by_its_comment():
+    from app.configs import config_comments, configs_dir
+    from app.methods.pipeline import load_estimation_config
+
+    docs = config_comments(configs_dir() / "estimation.toml")
+    cfg = load_estimation_config()
+    for table in ("local", "radiosity", "photon"):
+        for field in dataclasses.fields(getattr(cfg, table)):
+            if field.name in docs[table]:
+                assert docs[table][field.name], f"[{table}] {field.name} has no comment"
+    assert docs["local"]["max_rel_sd_rho_d"].endswith("leaves both not estimable)")   # continued lines joined

@@ -25,6 +25,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.configs import config_comments, configs_dir
 from app.gui.figures import draw_estimates
 from app.gui.knobs import KnobForm
 from app.gui.plot_canvas import PlotCanvas
@@ -64,6 +65,7 @@ class EstimateView(QWidget):
     def __init__(self, config: object, available: list[str], parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.config = config
+        self.docs = config_comments(configs_dir() / "estimation.toml")     # each knob's documentation: its tooltip
         self.checks: dict[str, QCheckBox] = {}
         self.forms: dict[str, KnobForm] = {}
         self.knob_tabs = QTabWidget()
@@ -101,7 +103,7 @@ class EstimateView(QWidget):
             self.checks[name] = cb
             lay.addWidget(cb)
             if ok and hasattr(self.config, name):
-                self.forms[name] = KnobForm(getattr(self.config, name))
+                self.forms[name] = KnobForm(getattr(self.config, name), docs=self.docs.get(name))
                 scroll = QScrollArea()
                 scroll.setWidget(self.forms[name])
                 scroll.setWidgetResizable(True)

@@ -162,3 +162,17 @@ def test_a_session_with_nothing_estimable_shows_its_views_without_a_crash(tmp_pa
     out = tmp_path / f"{view}.png"
     assert main(["gui", str(session.path), "--screenshot", str(out), "--view", view]) == 0
     assert QImage(str(out)).width() >= 1200
+
+
+def test_knobs_read_in_words_with_units_and_their_documentation_as_tooltip(qtbot):
+    from PySide6.QtWidgets import QFormLayout
+
+    view = EstimateView(load_estimation_config(), list(METHODS))
+    qtbot.addWidget(view)
+    form = view.forms["local"]
+    layout = form.layout()
+    assert isinstance(layout, QFormLayout)
+    labels = {layout.itemAt(i, QFormLayout.ItemRole.LabelRole).widget().text(): i for i in range(layout.rowCount())}
+    assert {"minimum Δθ_r² (deg²)", "minimum cosine", "window (px)", "detect θ (deg)"} <= set(labels)
+    tip = form.editor("min_dtheta2_deg2").toolTip()
+    assert "min_dtheta2_deg2" in tip and "ill-conditioned" in tip
