@@ -29,6 +29,7 @@ from app.gui.imaging import auto_exposure, to_qimage, tone_map
 from app.gui.lab_link import LabLink
 from app.gui.loaders import PlanPair, Snapshot, Thumb, log_text, open_session, plan_view_data, snapshot, thumb
 from app.gui.message_bar import MessageBar
+from app.gui.recent import LABS, SESSIONS, remember
 from app.gui.render_thread import FrameRequest, RenderThread
 from app.gui.session_panel import SessionPanel
 from app.gui.views.capture_view import CaptureView
@@ -185,6 +186,7 @@ class Controller(QObject):
             link.close()
             return
         self.link = link
+        self.v.devices.show_recent(remember(LABS, str(link.spec.path)))
         self._show_rows(rows)
         self.notice(f"connected: {link.devices.digitizer.device}, {link.devices.lamp_bank.device}; "
                     f"{LAMPS_ALL_OFF}")
@@ -298,6 +300,8 @@ class Controller(QObject):
         if snap.path != self.session_path:
             return
         self.snap = snap
+        if first:
+            self.v.session.show_recent(remember(SESSIONS, str(Path(snap.path).resolve())))
         self.v.session.show_steps(str(snap.path), snap.summary, snap.steps)
         if snap.range_image is not None:
             self.v.range.show_range(snap.range_image, snap.normals, snap.rig)

@@ -21,6 +21,7 @@ from PySide6.QtWidgets import (
 
 from app.acquisition.turntable import scene_names
 from app.gui.lab_link import DeviceRow
+from app.gui.recent import LABS, recent
 
 
 class DevicesPanel(QGroupBox):
@@ -38,6 +39,10 @@ class DevicesPanel(QGroupBox):
         browse = QPushButton("…")
         browse.setMaximumWidth(28)
         browse.clicked.connect(self._browse)
+        self.recent_labs = QComboBox()
+        self.recent_labs.setToolTip("lab files connected to before (remembered between runs)")
+        self.recent_labs.textActivated.connect(self._pick_recent)
+        self.show_recent(recent(LABS))
         self.scene_combo = QComboBox()
         self.scene_combo.addItems(list(scene_names()))
         self.scene_combo.setCurrentText("duck")
@@ -65,12 +70,24 @@ class DevicesPanel(QGroupBox):
         self._layout(browse)
         self.set_connected(False)
 
+    def show_recent(self, paths: list[str]) -> None:
+        """The remembered lab files, newest first, under a placeholder line."""
+        self.recent_labs.clear()
+        self.recent_labs.addItem("recent ..." if paths else "no recent labs")
+        self.recent_labs.addItems(paths)
+
+    def _pick_recent(self, path: str) -> None:
+        """Put a remembered lab file in the field (the placeholder line does nothing)."""
+        if self.recent_labs.currentIndex() > 0:
+            self.lab_edit.setText(path)
+
     def _layout(self, browse: QPushButton) -> None:
         """Arrange the widgets."""
         row1 = QHBoxLayout()
         row1.addWidget(QLabel("lab config"))
         row1.addWidget(self.lab_edit, 1)
         row1.addWidget(browse)
+        row1.addWidget(self.recent_labs)
         row2 = QHBoxLayout()
         row2.addWidget(QLabel("simulated scene"))
         row2.addWidget(self.scene_combo)

@@ -68,7 +68,21 @@ class MainWindow(QMainWindow):
         self.controller = Controller(self.views, self)
         self.abort_button.clicked.connect(self.controller.all_off_abort)
         QShortcut(QKeySequence(Qt.Key.Key_Escape), self, activated=self.controller.all_off_abort)
+        self.shortcuts = self._shortcuts()
         self.resize(1480, 940)
+
+    def _shortcuts(self) -> dict[str, QPushButton]:
+        """Keys for the common actions (each presses its button, so a disabled action stays disabled) and Ctrl+1..6
+        for the views; each button's tooltip says its key."""
+        v = self.views
+        keys = {"Ctrl+L": v.devices.connect_button, "Ctrl+R": v.range.scan_button, "Ctrl+P": v.plan.plan_button,
+                "Ctrl+K": v.capture.capture_button, "Ctrl+E": v.estimate.run_button, "Ctrl+O": v.session.open_button}
+        for key, button in keys.items():
+            QShortcut(QKeySequence(key), self, activated=button.click)
+            button.setToolTip(f"{button.toolTip() + '  ' if button.toolTip() else ''}[{key}]")
+        for k, name in enumerate(VIEW_NAMES, start=1):
+            QShortcut(QKeySequence(f"Ctrl+{k}"), self, activated=lambda name=name: self.show_view(name))
+        return keys
 
     def _central(self) -> QWidget:
         """Top bar, message bar, and the left panels beside the tabs."""

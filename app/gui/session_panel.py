@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
+    QComboBox,
     QFileDialog,
     QFormLayout,
     QGroupBox,
@@ -19,6 +20,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.gui.recent import SESSIONS, recent
 from app.gui.steps import Step, next_step
 
 
@@ -62,6 +64,10 @@ class SessionPanel(QGroupBox):
         self.open_edit.setPlaceholderText("recorded session folder")
         self.open_button = QPushButton("Open")
         self.open_button.clicked.connect(lambda: self.open_requested.emit(self.open_edit.text().strip()))
+        self.recent_combo = QComboBox()
+        self.recent_combo.setToolTip("sessions opened before (remembered between runs); choose one to open it")
+        self.recent_combo.textActivated.connect(self._open_recent)
+        self.show_recent(recent(SESSIONS))
         self.path_label = QLabel("no session")
         self.path_label.setWordWrap(True)
         self.checklist = QListWidget()
@@ -91,6 +97,7 @@ class SessionPanel(QGroupBox):
         box.addLayout(form)
         box.addWidget(self.new_button)
         box.addLayout(open_row)
+        box.addWidget(self.recent_combo)
         box.addWidget(self.path_label)
         box.addWidget(self.checklist)
         box.addWidget(self.next_label)
@@ -111,6 +118,18 @@ class SessionPanel(QGroupBox):
         """Choose a recorded session and open it."""
         path = QFileDialog.getExistingDirectory(self, "Recorded session")
         if path:
+            self.open_edit.setText(path)
+            self.open_requested.emit(path)
+
+    def show_recent(self, paths: list[str]) -> None:
+        """The remembered sessions, newest first, under a placeholder line."""
+        self.recent_combo.clear()
+        self.recent_combo.addItem("recent sessions ..." if paths else "no recent sessions")
+        self.recent_combo.addItems(paths)
+
+    def _open_recent(self, path: str) -> None:
+        """Open a remembered session (the placeholder line does nothing)."""
+        if self.recent_combo.currentIndex() > 0:
             self.open_edit.setText(path)
             self.open_requested.emit(path)
 

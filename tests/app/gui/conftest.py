@@ -33,6 +33,16 @@ def lab_data(sim: dict | None = None, faults: dict | None = None) -> dict:
     return data
 
 
+@pytest.fixture(autouse=True)
+def own_settings(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The GUI's remembered sessions and labs (QSettings) in a fresh folder per test, never the user's."""
+    from PySide6.QtCore import QSettings
+
+    folder = tmp_path_factory.mktemp("settings")
+    QSettings.setPath(QSettings.Format.IniFormat, QSettings.Scope.UserScope, str(folder))
+    yield folder
+
+
 @pytest.fixture
 def make_lab(tmp_path: Path) -> Callable[..., Path]:
     """Write a quick simulated-lab TOML: make_lab(sim={...}, faults={"digitizer": {...}})."""

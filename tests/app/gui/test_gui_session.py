@@ -147,3 +147,34 @@ def test_a_session_created_in_the_gui_records_operator_notes_and_id(qtbot, make_
     s = Session.open(tmp_path / "s", require_range=False)
     assert (s.operator, s.notes) == ("Y. Abe", "white glove\nturntable cleaned") and len(s.id) == 36
     assert "operator Y. Abe" in w.views.session.path_label.text()
+
+
+def test_opened_sessions_and_connected_labs_are_remembered_for_the_next_window(qtbot, make_lab, make_window, idle,
+                                                                                 tmp_path):
+    lab = make_lab()
+    s = simulate_session(tmp_path / "s", "sphere", [5, 29], RigConfig().with_size(SIZE, SIZE), SimOptions(spp=1))
+    w = make_window(lab)
+    connect(qtbot, w, idle)
+    w.controller.open_session(s.path)
+    idle(w)
+    again = make_window()
+    combo = again.views.session.recent_combo
+    assert [combo.itemText(i) for i in range(1, combo.count())] == [str(s.path.resolve())]
+    assert again.views.devices.recent_labs.itemText(1) == str(lab)
+    combo.setCurrentIndex(1)
+    combo.textActivated.emit(combo.currentText())
+    idle(again)
+    assert again.controller.session_path == s.path.resolve()
+
+
+def test_keys_switch_views_and_press_the_action_buttons(qtbot, make_window, idle):
+    w = make_window()
+    w.activateWindow()
+    qtbot.waitUntil(w.isActiveWindow, timeout=5000)                       # shortcuts act in the active window
+    qtbot.keyClick(w, Qt.Key.Key_4, Qt.KeyboardModifier.ControlModifier)
+    assert w.tabs.currentIndex() == 3                                      # Ctrl+4: the estimate view
+    assert "[Ctrl+R]" in w.views.range.scan_button.toolTip()
+    assert w.shortcuts["Ctrl+L"] is w.views.devices.connect_button
+    qtbot.keyClick(w, Qt.Key.Key_L, Qt.KeyboardModifier.ControlModifier)  # Ctrl+L: connect to the lab
+    idle(w)
+    assert w.controller.link is not None, w.views.messages.text
