@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from matplotlib import colormaps
@@ -12,9 +13,67 @@ from matplotlib.figure import Figure
 
 from app.methods.method_report import MethodReport
 from estimation.core.rig import RigConfig
-from estimation.core.states import STATE_NAMES, overall_state
+from estimation.core.states import NO_SURFACE, NOTE_NAMES, STATE_NAMES, diffuse_state, overall_state, specular_state
 
 STATE_COLOURS = {0: "#dddddd", 1: "#2e7d32", 2: "#9ccc65", 3: "#ffb300", 4: "#c62828"}
+
+
+# Colour bars of parameter maps end at this percentile of the surface pixels' values, so a few outliers (a lobe of
+# rho_s 6 at a misfit) do not wash out the rest; the bar says where it is clipped and how many pixels lie above.
+CLIP_PERCENTILE = 99.5
+CLIP_SLACK = 1.05       # a maximum within 5 % of that percentile is shown whole (nothing to clip)
+
+
+@dataclass(frozen=True)
+class ColourRange:
+    """The range a colour bar shows and the share of the values beyond its top."""
+
+    vmin: float
+    vmax: float
+    above: float
+
+    def label(self, name: str) -> str:
+        """The colour bar's label: the quantity, and the clip when there is one."""
+        if self.above <= 0:
+            return name
+        return f"{name}\nclipped at the {CLIP_PERCENTILE:g}th percentile ({100 * self.above:.1f}% of pixels above)"
+
+
+def robust_range(values: np.ndarray, *, percentile: float = CLIP_PERCENTILE) -> ColourRange:
+    """0 .. the percentile of the finite values (at least 1e-3), and the share of them above it."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return ColourRange(0.0, 1.0, 0.0)
+    top = max(float(np.percentile(v, percentile)), 1e-3)
+    if float(v.max()) <= top * CLIP_SLACK:
+        return ColourRange(0.0, max(float(v.max()), 1e-3), 0.0)
+    return ColourRange(0.0, top, float((v > top).mean()))
+
+
+def pixel_of(rig: RigConfig, phi_deg: float, z: float) -> tuple[int, int] | None:
+    """The (row, column) of the cylindrical image at scan angle phi (deg) and height z (m), None outside it."""
+    col = int(np.floor(phi_deg / 360.0 * rig.n_cols))
+    row = int(np.floor((z - rig.z_min) / (rig.z_max - rig.z_min) * rig.n_rows))
+    return (row, col) if 0 <= row < rig.n_rows and 0 <= col < rig.n_cols else None
+
+
+def pixel_readout(row: int, col: int, params: dict[str, np.ndarray], flags: np.ndarray,
+                  captures: dict[int, np.ndarray] | None = None) -> str:
+    """One pixel as text: its parameters, its flags in words, and what each capture recorded there."""
+    f = int(flags[row, col])
+    if overall_state(np.uint32(f)) == NO_SURFACE:
+        return f"row {row}, col {col}: no surface"
+    rd, rs, sg = params["rho_d"][row, col], params["rho_s"][row, col], float(params["sigma"][row, col])
+    notes = [name for bit, name in NOTE_NAMES.items() if f & bit]
+    d_state, s_state = (STATE_NAMES[int(fn(np.uint32(f)))] for fn in (diffuse_state, specular_state))
+    text = (f"row {row}, col {col}: rho_d ({rd[0]:.3f}, {rd[1]:.3f}, {rd[2]:.3f}), rho_s ({rs[0]:.3f}, {rs[1]:.3f},"
+            f" {rs[2]:.3f}), sigma {sg:.3f} rad · rho_d {d_state}, rho_s/sigma {s_state}"
+            + (f" ({', '.join(notes)})" if notes else ""))
+    if captures:
+        seen = ", ".join(f"{lamp}: {float(np.mean(img[row, col])):.3g}" for lamp, img in sorted(captures.items()))
+        text += f" · captured (mean RGB) per lamp {seen}"
+    return text
 
 
 def _extent(rig: RigConfig) -> list[float]:
@@ -45,8 +104,9 @@ def shade(normals: np.ndarray, rig: RigConfig) -> np.ndarray:
     return np.clip(np.einsum("rck,ck->rc", normals, light), 0.0, 1.0)
 
 
-def draw_range(fig: Figure, range_image: np.ndarray, normals: np.ndarray, rig: RigConfig) -> None:
-    """Range image with its colour bar, and the mesh normals as a shaded view."""
+def draw_range(fig: Figure, range_image: np.ndarray, normals: np.ndarray, rig: RigConfig,
+               readout: Callable[[int, int], str] | None = None) -> None:
+    """Range image with its colour bar, and the mesh normals as a shaded view; readout as in draw_params."""
     ax1, ax2 = fig.subplots(1, 2)
     r = np.where(np.isfinite(range_image), np.abs(range_image), np.nan)
     im = ax1.imshow(r, origin="lower", extent=_extent(rig), aspect="auto", cmap=_cmap("viridis"))
@@ -56,6 +116,7 @@ def draw_range(fig: Figure, range_image: np.ndarray, normals: np.ndarray, rig: R
                      vmin=0, vmax=1)
     _image_axes(ax2, rig, "mesh normals, shaded (light above-left of the camera)")
     fig.colorbar(im2, ax=ax2, label="shading cos(N, L)")
+    _set_readout(fig, rig, readout)
     fig.tight_layout()
 
 
@@ -65,8 +126,10 @@ def _state_bar(fig: Figure, ax, im) -> None:
     bar.ax.set_yticklabels([STATE_NAMES[k] for k in STATE_NAMES], fontsize=8)
 
 
-def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, rig: RigConfig, method: str) -> None:
-    """rho_d as RGB; rho_s and sigma with colour bars; the flags' overall state per pixel."""
+def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, rig: RigConfig, method: str,
+                readout: Callable[[int, int], str] | None = None) -> None:
+    """rho_d as RGB; rho_s and sigma with colour bars clipped at a robust percentile (the clip shown); the flags'
+    overall state per pixel. readout(row, col) is the text a pointer over any map shows (the toolbar's read-out)."""
     axes = fig.subplots(2, 2)
     no_surface = overall_state(flags) == 0
     rho_d = np.clip(np.nan_to_num(params["rho_d"], nan=0.93), 0, 1)
@@ -74,20 +137,42 @@ def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, r
     axes[0, 0].imshow(rho_d, origin="lower", extent=_extent(rig), aspect="auto")
     _image_axes(axes[0, 0], rig, f"{method}: diffuse albedo rho_d (RGB, 0..1)")
     rho_s = np.where(no_surface, np.nan, np.mean(params["rho_s"], axis=-1))
-    im = axes[0, 1].imshow(rho_s, origin="lower", extent=_extent(rig), aspect="auto", cmap=_cmap("magma"))
-    _image_axes(axes[0, 1], rig, "specular coefficient rho_s")
-    fig.colorbar(im, ax=axes[0, 1], label="rho_s (mean of R, G, B)")
+    _clipped_map(fig, axes[0, 1], rho_s, rig, "magma", "specular coefficient rho_s", "rho_s (mean of R, G, B)")
     sigma = np.where(no_surface, np.nan, params["sigma"])
-    im = axes[1, 0].imshow(sigma, origin="lower", extent=_extent(rig), aspect="auto", cmap=_cmap("cividis"))
-    _image_axes(axes[1, 0], rig, "roughness sigma")
-    fig.colorbar(im, ax=axes[1, 0], label="sigma (rad)")
+    _clipped_map(fig, axes[1, 0], sigma, rig, "cividis", "roughness sigma", "sigma (rad)")
     cmap = ListedColormap([STATE_COLOURS[k] for k in STATE_NAMES])
     norm = BoundaryNorm([k - 0.5 for k in STATE_NAMES] + [max(STATE_NAMES) + 0.5], cmap.N)
     im = axes[1, 1].imshow(overall_state(flags), origin="lower", extent=_extent(rig), aspect="auto", cmap=cmap,
                            norm=norm, interpolation="nearest")
     _image_axes(axes[1, 1], rig, "flags: how each pixel was determined")
     _state_bar(fig, axes[1, 1], im)
+    _set_readout(fig, rig, readout)
     fig.tight_layout()
+
+
+def _clipped_map(fig: Figure, ax, values: np.ndarray, rig: RigConfig, cmap: str, title: str, name: str) -> None:
+    """A parameter map whose colour bar ends at the robust range, with an arrow and a label where it clips."""
+    rng = robust_range(values)
+    im = ax.imshow(values, origin="lower", extent=_extent(rig), aspect="auto", cmap=_cmap(cmap), vmin=rng.vmin,
+                   vmax=rng.vmax)
+    _image_axes(ax, rig, title)
+    fig.colorbar(im, ax=ax, label=rng.label(name), extend="max" if rng.above > 0 else "neither")
+
+
+def _set_readout(fig: Figure, rig: RigConfig, readout: Callable[[int, int], str] | None) -> None:
+    """Every image of the figure reads out its pixel with readout(row, col) (nothing when None)."""
+    if readout is not None:
+        for ax in fig.axes:
+            if ax.images:
+                ax.format_coord = _format_coord(rig, readout)
+
+
+def _format_coord(rig: RigConfig, readout: Callable[[int, int], str]) -> Callable[[float, float], str]:
+    """A matplotlib format_coord: the pixel under the pointer as readout() says it."""
+    def fmt(x: float, y: float) -> str:
+        at = pixel_of(rig, x, y)
+        return readout(*at) if at is not None else ""
+    return fmt
 
 
 def _truth_rel(report: MethodReport, name: str) -> float | None:

@@ -6,8 +6,8 @@ import numpy as np
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import QComboBox, QHBoxLayout, QLabel, QVBoxLayout, QWidget
 
-from app.gui.figures import draw_params
-from app.gui.plot_canvas import PlotCanvas
+from app.gui.figures import draw_params, pixel_readout
+from app.gui.plot_canvas import ReadoutCanvas
 from app.methods.method_report import MethodReport, ReportError
 from app.session.store import Results
 from estimation.core.rig import RigConfig
@@ -38,7 +38,8 @@ class ResultsView(QWidget):
         self.method_combo.currentTextChanged.connect(self._chosen)
         self.summary = QLabel("")
         self.summary.setWordWrap(True)
-        self.canvas = PlotCanvas(10, 6.5)
+        self.plots = ReadoutCanvas(10, 6.5)          # toolbar (zoom, pan, save), the maps, the pixel read-out
+        self.canvas, self.toolbar, self.readout = self.plots.canvas, self.plots.toolbar, self.plots.readout
         self.canvas.message("no results yet: run an estimation")
         top = QHBoxLayout()
         top.addWidget(QLabel("method"))
@@ -46,7 +47,7 @@ class ResultsView(QWidget):
         top.addWidget(self.summary, 1)
         box = QVBoxLayout(self)
         box.addLayout(top)
-        box.addWidget(self.canvas, 1)
+        box.addWidget(self.plots, 1)
         self._quiet = False
 
     def _chosen(self, method: str) -> None:
@@ -63,13 +64,18 @@ class ResultsView(QWidget):
             self.method_combo.setCurrentText(current)
         self._quiet = False
 
-    def show_results(self, method: str, results: Results, rig: RigConfig) -> None:
-        """Draw one method's maps."""
+    def show_results(self, method: str, results: Results, rig: RigConfig,
+                     captures: dict[int, np.ndarray] | None = None) -> None:
+        """Draw one method's maps; the read-out names each pixel's values, flags and captured values."""
         try:
             self.summary.setText(coverage_text(MethodReport.from_json(results.report), results.flags))
         except ReportError as e:
             self.summary.setText(f"{method}: {e}")
-        self.canvas.show_figure(lambda fig: draw_params(fig, results.params, results.flags, rig, method))
+
+        def readout(row: int, col: int) -> str:
+            return pixel_readout(row, col, results.params, results.flags, captures)
+
+        self.canvas.show_figure(lambda fig: draw_params(fig, results.params, results.flags, rig, method, readout))
 
     def clear(self) -> None:
         """No results."""

@@ -15,6 +15,7 @@ from app.gui.views.estimate_view import EstimateView
 from app.methods.events import EstimationEvent, Stage
 from app.methods.pipeline import METHODS, load_estimation_config
 from app.session.store import Session
+from estimation.core.states import ESTIMATED, diffuse_state
 
 
 def opened(make_window, idle, path):
@@ -176,3 +177,51 @@ def test_knobs_read_in_words_with_units_and_their_documentation_as_tooltip(qtbot
     assert {"minimum Δθ_r² (deg²)", "minimum cosine", "window (px)", "detect θ (deg)"} <= set(labels)
     tip = form.editor("min_dtheta2_deg2").toolTip()
     assert "min_dtheta2_deg2" in tip and "ill-conditioned" in tip
+
+
+def test_colour_bars_end_at_the_robust_percentile_and_say_how_much_is_clipped():
+    from app.gui.figures import robust_range
+
+    values = np.concatenate([np.linspace(0.0, 0.5, 995), np.full(5, 6.0), [np.nan]])
+    rng = robust_range(values)
+    assert 0.5 <= rng.vmax < 0.6 and abs(rng.above - 0.005) < 1e-9      # the five outliers lie above the bar
+    assert "clipped at the 99.5th percentile (0.5% of pixels above)" in rng.label("rho_s")
+    assert robust_range(np.linspace(0, 1, 10)).label("sigma") == "sigma"          # nothing above: no clip said
+
+
+def test_the_results_view_reads_out_the_pixel_under_the_pointer(qtbot, make_window, idle, estimated_session):
+    from matplotlib.backend_bases import MouseEvent
+
+    w = opened(make_window, idle, estimated_session)
+    w.show_view("results")
+    view = w.views.results
+    qtbot.waitUntil(lambda: any(ax.images for ax in view.canvas.figure.axes), timeout=20000)
+    res = Session.open(estimated_session).read_results("local")
+    row, col = np.argwhere(diffuse_state(res.flags) == ESTIMATED)[0]        # a pixel with its own rho_d
+    rig = Session.open(estimated_session).rig
+    ax = view.canvas.figure.axes[0]
+    x = (col + 0.5) / rig.n_cols * 360.0
+    y = rig.z_min + (row + 0.5) / rig.n_rows * (rig.z_max - rig.z_min)
+    view.canvas.draw()
+    px, py = ax.transData.transform((x, y))
+    view.canvas.callbacks.process("motion_notify_event", MouseEvent("motion_notify_event", view.canvas, px, py))
+    text = view.readout.text()
+    assert text.startswith(f"row {row}, col {col}: rho_d (") and "rho_d estimated" in text
+    assert "captured (mean RGB) per lamp" in text
+    assert view.toolbar is not None and view.toolbar.actions()                     # zoom, pan, save
+
+
+def test_the_range_view_reads_out_range_and_normal_under_the_pointer(make_window, idle, estimated_session):
+    from matplotlib.backend_bases import MouseEvent
+
+    w = opened(make_window, idle, estimated_session)
+    plots = w.views.range.plots
+    ax = plots.canvas.figure.axes[0]
+    rig = Session.open(estimated_session).rig
+    r = Session.open(estimated_session).read_range()
+    row, col = np.argwhere(np.isfinite(r))[0]
+    plots.canvas.draw()
+    px, py = ax.transData.transform(((col + 0.5) / rig.n_cols * 360.0,
+                                     rig.z_min + (row + 0.5) / rig.n_rows * (rig.z_max - rig.z_min)))
+    plots.canvas.callbacks.process("motion_notify_event", MouseEvent("motion_notify_event", plots.canvas, px, py))
+    assert plots.readout.text().startswith(f"row {row}, col {col}: range {abs(float(r[row, col])):.5f} m")
