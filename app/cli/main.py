@@ -13,6 +13,7 @@ from pathlib import Path
 from app.acquisition import planning, scan
 from app.acquisition.devices import load_lab
 from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
+from app.cli import export as export_cli
 from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
@@ -90,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     scan_cli.add_scan_parser(sub)
     scan_cli.add_sim_lab_parser(sub)
     quality_cli.add_parsers(sub)
+    export_cli.add_parser(sub)
 
     p = sub.add_parser("demo", help="run the main job on the simulated default")
     p.add_argument("--out", help="where to write the demo session (default: a new folder under ./refscan-demo)")
@@ -310,7 +312,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "estimate": cmd_estimate, "plan": cmd_plan,
             "demo": cmd_demo, "bench": cmd_bench, "scan": scan_cli.cmd_scan, "sim-lab": scan_cli.cmd_sim_lab,
-            "gui": cmd_gui, **quality_cli.COMMANDS}
+            "gui": cmd_gui, **quality_cli.COMMANDS, **export_cli.COMMANDS}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,65 @@
+"""The exported surface: the range-derived grid mesh with one method's estimated parameters at its vertices."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.session.store import Session
+from estimation.core.surface import range_to_mesh
+
+
+@dataclass(frozen=True)
+class ExportSurface:
+    """The mesh the methods estimate on (vertices that belong to a face), with UVs and per-vertex parameters.
+
+    uv = ((j + 0.5) / n_cols, (i + 0.5) / n_rows) of a vertex's pixel (row i, column j): texel centres measured
+    from the first scanline of the parameter images (row 0, the bottom of the object, as every refscan image).
+    """
+
+    vertices: np.ndarray   # [V, 3] float64 metres, refscan's world frame (z up, the rotation axis)
+    faces: np.ndarray      # [F, 3] int64, wound outwards
+    normals: np.ndarray    # [V, 3] float64 unit vertex normals (the methods' own, estimation.core.surface)
+    uv: np.ndarray         # [V, 2] float64
+    pixels: np.ndarray     # [V] int64 flat pixel index i * n_cols + j
+    rho_d: np.ndarray      # [V, 3] float32, as in params.exr
+    rho_s: np.ndarray      # [V, 3] float32
+    sigma: np.ndarray      # [V] float32
+    flags: np.ndarray      # [V] uint32
+    maps: dict[str, np.ndarray]   # params.exr: rho_d, rho_s [R, C, 3], sigma [R, C] float32; flags [R, C] uint32
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n_rows, n_cols) of the parameter images."""
+        return self.maps["sigma"].shape
+
+
+def pixel_uv(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Flat pixel indices -> texel-centre UVs ((j + 0.5) / C, (i + 0.5) / R), [V, 2]."""
+    rows, cols = shape
+    i, j = np.divmod(np.asarray(pixels, np.int64), cols)
+    return np.stack([(j + 0.5) / cols, (i + 0.5) / rows], axis=1)
+
+
+def export_surface(session: Session, method: str) -> ExportSurface:
+    """The session's grid mesh (built as the methods build it) with results/<method>/params.exr at its vertices.
+
+    Vertices that belong to no face (isolated pixels, which have no normal) are left out and the faces re-indexed.
+    """
+    results = session.read_results(method)
+    mesh = range_to_mesh(session.read_range(), session.rig)
+    used = np.zeros(len(mesh.vertices), bool)
+    used[mesh.faces.reshape(-1)] = True
+    used &= np.isfinite(mesh.normals).all(axis=1)
+    new_index = np.cumsum(used) - 1
+    faces = new_index[mesh.faces[used[mesh.faces].all(axis=1)]]
+    pixels = mesh.vertex_pixel[used]
+    maps = {"rho_d": results.params["rho_d"].astype(np.float32), "rho_s": results.params["rho_s"].astype(np.float32),
+            "sigma": results.params["sigma"].astype(np.float32), "flags": results.flags.astype(np.uint32)}
+    shape = maps["sigma"].shape
+    return ExportSurface(
+        vertices=mesh.vertices[used], faces=faces.astype(np.int64), normals=mesh.normals[used],
+        uv=pixel_uv(pixels, shape), pixels=pixels,
+        rho_d=maps["rho_d"].reshape(-1, 3)[pixels], rho_s=maps["rho_s"].reshape(-1, 3)[pixels],
+        sigma=maps["sigma"].reshape(-1)[pixels], flags=maps["flags"].reshape(-1)[pixels], maps=maps)
