@@ -22,15 +22,29 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 # Mitsuba variant used unless --variant says otherwise: the vectorised CPU one.
 DEFAULT_VARIANT = "llvm_ad_rgb"
+# Every pixel-centre ray passes exactly through its own mesh vertex (the mesh is made from the range image), and
+# Mitsuba's ray-triangle test is not watertight there: on a 128x128 vase 16 % of those rays fell through between
+# the six triangles meeting at the vertex. --rig therefore moves each ray by these fractions of a pixel along
+# +e_t (towards column j+1) and +z (towards row i+1), unequal so it lands inside one triangle, not on a diagonal.
+# Measured on 32x32 and 128x128 ducks and a 128x128 vase (docs/export.md): 1e-6 still falls through (13 % of the
+# vase's rays), 1e-4 moves hits on grazing faces by up to a pixel; 1e-5 does neither.
+NUDGE_COLUMN, NUDGE_ROW = 1e-5, 2e-5
 
 
-def rig_rays(layout: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The rig's pixel-centre rays: origins and unit directions [n_rows, n_cols, 3] (RIG.md, Frame and rotation)."""
+def rig_rays(layout: dict, nudge: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The rig's pixel-centre rays: origins and unit directions [n_rows, n_cols, 3] (RIG.md, Frame and rotation).
+
+    nudge = (column, row) fractions of a pixel: the origins move by that much along +e_t (at the radius of the
+    object cylinder, 1/n_cols of a turn being a pixel) and +z.
+    """
     rows, cols = int(layout["n_rows"]), int(layout["n_cols"])
     phi = 2.0 * np.pi * np.arange(cols) / cols
     e_r = np.stack([np.cos(phi), np.sin(phi), np.zeros(cols)], axis=-1)
-    z = layout["z_min"] + (np.arange(rows) + 0.5) * (layout["z_max"] - layout["z_min"]) / rows
-    origins = layout["r_cam"] * e_r[None, :, :] + z[:, None, None] * np.array([0.0, 0.0, 1.0])
+    e_t = np.stack([-np.sin(phi), np.cos(phi), np.zeros(cols)], axis=-1)
+    pitch_z = (layout["z_max"] - layout["z_min"]) / rows
+    pitch_t = 2.0 * np.pi * layout["object_radius"] / cols
+    z = layout["z_min"] + (np.arange(rows) + 0.5 + nudge[1]) * pitch_z
+    origins = (layout["r_cam"] * e_r + nudge[0] * pitch_t * e_t)[None, :, :] + z[:, None, None] * np.array([0, 0, 1.0])
     return origins, np.broadcast_to(-e_r[None, :, :], origins.shape).copy()
 
 
@@ -44,7 +58,7 @@ def render_rig(mi: object, scene: object, layout: dict, spp: int, seed: int) -> 
     """Radiance [n_rows, n_cols, 3] along the rig's rays, spp paths each, the lamp at its column's position."""
     import drjit as dr  # lazy: Mitsuba's array library, present only where Mitsuba is installed
 
-    origins, dirs = rig_rays(layout)
+    origins, dirs = rig_rays(layout, (NUDGE_COLUMN, NUDGE_ROW))
     rows, cols = origins.shape[:2]
     params = mi.traverse(scene)
     integrator = scene.integrator()

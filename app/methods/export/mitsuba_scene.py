@@ -113,6 +113,7 @@ def scene_xml(rig: RigConfig, lamp: int, column: int, mesh: str, textures: str) 
 def rig_json(rig: RigConfig, lamp: int, column: int) -> dict:
     """What render.py needs for the rig's own rays: the scan layout and the lamp's position at every column."""
     return {"n_rows": rig.n_rows, "n_cols": rig.n_cols, "z_min": rig.z_min, "z_max": rig.z_max, "r_cam": rig.r_cam,
+            "object_radius": rig.object_radius,
             "lamp": lamp, "column": column, "lamp_intensity": float(rig.intensity * rig.lamp_gains[lamp]),
             "lamp_positions": lamp_positions(rig)[lamp].tolist()}
 

@@ -16,6 +16,9 @@ class ExportSurface:
 
     uv = ((j + 0.5) / n_cols, (i + 0.5) / n_rows) of a vertex's pixel (row i, column j): texel centres measured
     from the first scanline of the parameter images (row 0, the bottom of the object, as every refscan image).
+    The faces that close the ring (between columns n_cols - 1 and 0) use copies of their column-0 vertices with
+    u + 1, so a texture lookup inside them stays between those two texels (the textures wrap in u) instead of
+    sweeping back across the whole image; those copies come after the grid's own vertices.
     """
 
     vertices: np.ndarray   # [V, 3] float64 metres, refscan's world frame (z up, the rotation axis)
@@ -42,10 +45,26 @@ def pixel_uv(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return np.stack([(j + 0.5) / cols, (i + 0.5) / rows], axis=1)
 
 
+def split_seam(faces: np.ndarray, pixels: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """Faces with their column-0 corners moved to new vertices where they also touch column n_cols - 1, and the
+    vertex each new one copies ([V'] indices into the old vertices, the old ones first)."""
+    col = pixels % n_cols
+    c = col[faces]
+    seam = (c == n_cols - 1).any(axis=1) & (c == 0).any(axis=1)
+    corners = seam[:, None] & (c == 0)
+    copied = np.unique(faces[corners])
+    remap = np.full(len(pixels), -1, np.int64)
+    remap[copied] = len(pixels) + np.arange(len(copied))
+    out = faces.copy()
+    out[corners] = remap[faces[corners]]
+    return out, np.concatenate([np.arange(len(pixels)), copied])
+
+
 def export_surface(session: Session, method: str) -> ExportSurface:
     """The session's grid mesh (built as the methods build it) with results/<method>/params.exr at its vertices.
 
-    Vertices that belong to no face (isolated pixels, which have no normal) are left out and the faces re-indexed.
+    Vertices that belong to no face (isolated pixels, which have no normal) are left out and the faces re-indexed;
+    the seam's copies are added (split_seam).
     """
     results = session.read_results(method)
     mesh = range_to_mesh(session.read_range(), session.rig)
@@ -54,12 +73,16 @@ def export_surface(session: Session, method: str) -> ExportSurface:
     used &= np.isfinite(mesh.normals).all(axis=1)
     new_index = np.cumsum(used) - 1
     faces = new_index[mesh.faces[used[mesh.faces].all(axis=1)]]
-    pixels = mesh.vertex_pixel[used]
+    grid_pixels = mesh.vertex_pixel[used]
+    faces, source = split_seam(faces, grid_pixels, session.rig.n_cols)
+    pixels = grid_pixels[source]
     maps = {"rho_d": results.params["rho_d"].astype(np.float32), "rho_s": results.params["rho_s"].astype(np.float32),
             "sigma": results.params["sigma"].astype(np.float32), "flags": results.flags.astype(np.uint32)}
     shape = maps["sigma"].shape
+    uv = pixel_uv(pixels, shape)
+    uv[len(grid_pixels):, 0] += 1.0          # the seam's copies of column 0
     return ExportSurface(
-        vertices=mesh.vertices[used], faces=faces.astype(np.int64), normals=mesh.normals[used],
-        uv=pixel_uv(pixels, shape), pixels=pixels,
+        vertices=mesh.vertices[used][source], faces=faces.astype(np.int64), normals=mesh.normals[used][source],
+        uv=uv, pixels=pixels,
         rho_d=maps["rho_d"].reshape(-1, 3)[pixels], rho_s=maps["rho_s"].reshape(-1, 3)[pixels],
         sigma=maps["sigma"].reshape(-1)[pixels], flags=maps["flags"].reshape(-1)[pixels], maps=maps)

@@ -4,6 +4,7 @@ re-opened by an independent reader (trimesh; an XML parser, and Mitsuba where in
 from __future__ import annotations
 
 import json
+import os
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -15,10 +16,11 @@ from app.acquisition.simulate import SimOptions, simulate_session
 from app.cli.main import main
 from app.methods.export import export_session
 from app.methods.export.gltf_brdf import GltfMaterial, gltf_brdf, gltf_material
-from app.methods.export.mitsuba_render import rig_rays
+from app.methods.export.mitsuba_render import render_rig, rig_rays
 from app.methods.export.mitsuba_scene import column_camera
 from app.methods.export.textures import srgb_encode, to_bytes
 from app.methods.pipeline import estimate_session, load_estimation_config
+from app.methods.relight import render_rig_lamp
 from app.session.exr import read_exr
 from estimation.core.brdf import brdf as eq1_brdf
 from estimation.core.rig import RigConfig, camera_rays, lamp_positions
@@ -50,12 +52,12 @@ def params(session):
 
 
 def pixel_of_uv(u, v_from_first_row, shape):
-    """(row, col) of texel-centre UVs; asserts they sit at texel centres."""
+    """(row, col) of texel-centre UVs (u wraps: the seam's vertices have u > 1); asserts they sit at texel centres."""
     rows, cols = shape
     i, j = v_from_first_row * rows - 0.5, u * cols - 0.5
     np.testing.assert_allclose(i, np.round(i), atol=1e-4)
     np.testing.assert_allclose(j, np.round(j), atol=1e-4)
-    return np.round(i).astype(int), np.round(j).astype(int)
+    return np.round(i).astype(int), np.round(j).astype(int) % cols
 
 
 def the_methods_mesh(session):
@@ -85,7 +87,7 @@ def test_ply_vertices_and_normals_are_the_methods_own(session, exported):
     mesh, used = the_methods_mesh(session)
     i, j = pixel_of_uv(raw["u"], raw["v"], (RIG.n_rows, RIG.n_cols))
     vertex = mesh.pixel_vertex[i, j]
-    assert used[vertex].all() and used.sum() == len(raw)
+    assert used[vertex].all() and set(vertex) == set(np.nonzero(used)[0])
     np.testing.assert_allclose(np.stack([raw["x"], raw["y"], raw["z"]], -1), mesh.vertices[vertex], atol=1e-7)
     np.testing.assert_allclose(np.stack([raw["nx"], raw["ny"], raw["nz"]], -1), mesh.normals[vertex], atol=1e-7)
 
@@ -118,6 +120,14 @@ def test_ply_properties_become_mitsuba_mesh_attributes(exported):
     props = m.metadata["_ply_raw"]["vertex"]["data"].dtype.names
     assert mitsuba_attribute_names(props) == ["vertex_color", "vertex_rho_d_color", "vertex_rho_s_color",
                                               "vertex_sigma", "vertex_flags"]
+
+
+def test_faces_across_the_seam_interpolate_u_between_neighbouring_texels(exported):
+    m = trimesh.load(exported["ply"][0] / "mesh.ply", process=False)
+    raw = m.metadata["_ply_raw"]["vertex"]["data"]
+    span = np.ptp(raw["u"][np.asarray(m.faces)], axis=1) * RIG.n_cols
+    assert (span > RIG.n_cols - 2).sum() == 0 and span.max() <= 1 + 1e-4
+    assert (raw["u"] > 1).any()          # the duck closes around the axis, so the seam has copies
 
 
 def test_obj_reopened_by_trimesh_has_pixel_centre_uvs_and_the_rho_d_texture(session, exported):
@@ -222,15 +232,79 @@ def test_render_py_rays_are_the_rigs_pixel_centre_rays(exported):
     np.testing.assert_allclose(layout["lamp_positions"], lamp_positions(RIG)[layout["lamp"]], atol=1e-15)
 
 
-def test_mitsuba_loads_the_exported_scene(exported):
+def stand_in_rig_bsdf(mi):
+    """Eq. 1 as a Mitsuba BSDF (eval exact, cosine sampling), for when sim/mitsuba/bsdf.py is not in this tree:
+    with a point lamp and direct light only, Mitsuba renders eq. 1 through eval alone."""
+    import drjit as dr
+
+    class Eq1(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.rho_d, self.rho_s, self.sigma = props["rho_d"], props["rho_s"], props["sigma"]
+            self.m_flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
+            self.m_components = [self.m_flags]
+
+        def eval(self, ctx, si, wo, active=True):
+            ci, co = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
+            theta_r = dr.acos(dr.clip(dr.normalize(si.wi + wo).z, -1.0, 1.0))
+            lobe = dr.exp(-0.5 * dr.square(theta_r / self.sigma.eval_1(si, active)))
+            f = self.rho_d.eval(si, active) * dr.inv_pi + self.rho_s.eval(si, active) * lobe / (ci * co)
+            return dr.select((ci > 0) & (co > 0) & active, f * co, 0.0)
+
+        def pdf(self, ctx, si, wo, active=True):
+            return mi.warp.square_to_cosine_hemisphere_pdf(wo)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            bs = mi.BSDFSample3f()
+            bs.wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            bs.pdf, bs.eta, bs.sampled_component = self.pdf(ctx, si, bs.wo, active), 1.0, 0
+            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.DiffuseReflection)
+            return bs, dr.select(bs.pdf > 0, self.eval(ctx, si, bs.wo, active) / bs.pdf, 0.0)
+
+        def to_string(self):
+            return "Eq1StandIn"
+
+    mi.register_bsdf("refscan_rig", lambda props: Eq1(props))
+
+
+@pytest.fixture(scope="module")
+def mitsuba():
+    """Mitsuba's llvm_ad_rgb variant with the RIG BSDF registered (refscan's plugin, or the stand-in)."""
     mi = pytest.importorskip("mitsuba", reason="Mitsuba 3 is not installed (the refscan[mitsuba] extra)")
-    bsdf = pytest.importorskip("sim.mitsuba.bsdf", reason="the RIG BSDF plugin (sim/mitsuba/bsdf.py) is not here")
-    mi.set_variant("scalar_rgb")
-    bsdf.register()
-    scene = mi.load_file(str(exported["mitsuba"][0] / "scene.xml"), spp="1")
+    if not os.environ.get("DRJIT_LIBLLVM_PATH"):
+        pytest.skip("DRJIT_LIBLLVM_PATH is not set: Dr.Jit's CPU variant needs libLLVM 19 (docs/export.md)")
+    mi.set_variant("llvm_ad_rgb")
+    try:
+        from sim.mitsuba.bsdf import register
+    except ImportError:
+        stand_in_rig_bsdf(mi)
+    else:
+        register()
+    return mi
+
+
+def test_mitsuba_loads_the_exported_scene_with_the_plys_attributes(mitsuba, exported):
+    folder, result = exported["mitsuba"]
+    scene = mitsuba.load_file(str(folder / "scene.xml"), spp="1")
     (shape,) = scene.shapes()
-    assert shape.vertex_count() == exported["mitsuba"][1].vertices
-    assert shape.has_attribute("vertex_rho_d_color") and shape.has_attribute("vertex_sigma")
+    assert shape.vertex_count() == result.vertices and shape.face_count() == result.faces
+    assert all(shape.has_attribute(a) for a in json.loads((folder / "export.json").read_text())["mitsuba_attributes"])
+    raw = trimesh.load(folder / "mesh.ply", process=False).metadata["_ply_raw"]["vertex"]["data"]
+    np.testing.assert_array_equal(np.asarray(shape.attribute_buffer("vertex_sigma")), raw["sigma_0"])
+
+
+def test_mitsuba_render_of_the_scene_at_the_rigs_rays_matches_refscans_direct_render(mitsuba, session, exported):
+    folder, result = exported["mitsuba"]
+    scene = mitsuba.load_file(str(folder / "scene.xml"), spp="1", max_depth="2")
+    image = render_rig(mitsuba, scene, json.loads((folder / "rig.json").read_text()), 1, 0)
+    ref = render_rig_lamp(session, "local", result.lamp).direct
+    lit = (ref.sum(-1) > 0) & (image.sum(-1) > 0)
+    rel = np.abs(image - ref).sum(-1)[lit] / ref.sum(-1)[lit]
+    assert lit.sum() > 0.5 * (ref.sum(-1) > 0).sum()    # the rest: rays grazing the mesh's boundary vertices
+    assert rel.max() < 0.01
 
 
 def test_an_existing_out_is_refused_with_one_line_and_left_alone(session, tmp_path, capsys):
