@@ -15,7 +15,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("session")
     p.add_argument("--method", required=True, help="whose results: local (I), radiosity (II), photon (III), or a "
                                                    "results/ folder name")
-    p.add_argument("--format", required=True, choices=FORMATS, help="ply, obj (+ mtl), gltf (+ bin) or mitsuba")
+    p.add_argument("--format", required=True, help=f"one of {', '.join(FORMATS)}: ply, obj (+ mtl), gltf (+ bin) "
+                                                    "or a mitsuba scene")
     p.add_argument("--out", required=True, help="new folder for the files (must not exist; nothing is overwritten)")
     p.add_argument("--lamp", type=int, help="mitsuba: the rig lamp of the scene (default: the first captured lamp "
                                             "used for estimation)")

@@ -27,7 +27,8 @@ DEFAULT_VARIANT = "llvm_ad_rgb"
 # the six triangles meeting at the vertex. --rig therefore moves each ray by these fractions of a pixel along
 # +e_t (towards column j+1) and +z (towards row i+1), unequal so it lands inside one triangle, not on a diagonal.
 # Measured on 32x32 and 128x128 ducks and a 128x128 vase (docs/export.md): 1e-6 still falls through (13 % of the
-# vase's rays), 1e-4 moves hits on grazing faces by up to a pixel; 1e-5 does neither.
+# vase's rays), 1e-3 and 1e-4 move hits on the duck's grazing faces far enough to change their shading; 1e-5
+# does neither.
 NUDGE_COLUMN, NUDGE_ROW = 1e-5, 2e-5
 
 

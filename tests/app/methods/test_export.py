@@ -294,6 +294,8 @@ def test_mitsuba_loads_the_exported_scene_with_the_plys_attributes(mitsuba, expo
     assert all(shape.has_attribute(a) for a in json.loads((folder / "export.json").read_text())["mitsuba_attributes"])
     raw = trimesh.load(folder / "mesh.ply", process=False).metadata["_ply_raw"]["vertex"]["data"]
     np.testing.assert_array_equal(np.asarray(shape.attribute_buffer("vertex_sigma")), raw["sigma_0"])
+    rho_d = np.stack([raw[f"rho_d_{c}"] for c in "rgb"], -1).reshape(-1)
+    np.testing.assert_array_equal(np.asarray(shape.attribute_buffer("vertex_rho_d_color")), rho_d)
 
 
 def test_mitsuba_render_of_the_scene_at_the_rigs_rays_matches_refscans_direct_render(mitsuba, session, exported):
@@ -322,6 +324,13 @@ def test_a_method_without_results_is_one_line_exit_2(session, tmp_path, capsys):
     assert main(["export", str(session.path), "--method", "III", "--format", "obj", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no results for method 'III'" in err and not out.exists()
+
+
+def test_an_unknown_format_is_one_line_exit_2(session, tmp_path, capsys):
+    out = tmp_path / "new"
+    assert main(["export", str(session.path), "--method", "I", "--format", "stl", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown format 'stl'" in err and not out.exists()
 
 
 def test_the_cli_writes_every_format(session, tmp_path, capsys):
