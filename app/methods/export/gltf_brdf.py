@@ -32,6 +32,8 @@ DIELECTRIC_F0 = 0.04
 SPECULAR_COLOR_FACTOR = 1.0 / DIELECTRIC_F0
 # The smallest roughness^2 written: glTF's D is singular at a = 0 (Appendix B, note on zero roughness).
 MIN_ALPHA = 1e-3
+# The largest specular strength w that baseColor = rho_d / (1 - w) divides by (w = 1 leaves no diffuse part).
+MAX_DIVIDED_SPECULAR = 1.0 - 1e-6
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,7 @@ def gltf_material(rho_d: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray) -> Gl
     f0 = np.clip(4 * np.pi * alpha[..., None] ** 2 * np.maximum(rho_s, 0.0), 0.0, 1.0)
     w = f0.max(axis=-1)
     colour = np.where(w[..., None] > 0, f0 / np.where(w > 0, w, 1.0)[..., None], 0.0)
-    base = np.clip(np.maximum(rho_d, 0.0) / (1.0 - np.minimum(w, 1.0 - 1e-6))[..., None], 0.0, 1.0)
+    base = np.clip(np.maximum(rho_d, 0.0) / (1.0 - np.minimum(w, MAX_DIVIDED_SPECULAR))[..., None], 0.0, 1.0)
     return GltfMaterial(base_color=base, roughness=np.sqrt(alpha), specular_color=colour, specular=w)
 
 
