@@ -333,6 +333,14 @@ def test_an_unknown_format_is_one_line_exit_2(session, tmp_path, capsys):
     assert err.count("\n") == 1 and "unknown format 'stl'" in err and not out.exists()
 
 
+def test_a_lamp_outside_the_rig_is_one_line_exit_2(session, tmp_path, capsys):
+    out = tmp_path / "new"
+    assert main(["export", str(session.path), "--method", "I", "--format", "mitsuba", "--lamp", "60", "--out",
+                 str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--lamp 60" in err and not out.exists()
+
+
 def test_the_cli_writes_every_format(session, tmp_path, capsys):
     for fmt in ("ply", "obj", "gltf", "mitsuba"):
         assert main(["export", str(session.path), "--method", "local", "--format", fmt, "--out",
