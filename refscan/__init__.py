@@ -22,6 +22,7 @@ from app.acquisition.planning import PlanOutcome, load_planner_config, plan_rang
 from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
 from app.configs import rig_for
 from app.methods.events import EstimationEvent, EstimationSink
+from app.methods.export import FORMATS, ExportResult, export_session
 from app.methods.method_report import MethodReport
 from app.methods.pipeline import (
     METHODS,
@@ -48,6 +49,7 @@ from sim.scenes import SCENE_NAMES
 
 __all__ = [
     "ESTIMATED", "NOTE_NAMES", "STATE_NAMES", "diffuse_state", "overall_state", "specular_state",
+    "EXPORT_FORMATS", "ExportResult", "export",
     "EstimationConfig", "EstimationEvent", "LocalConfig", "LocalResult", "MethodReport", "MethodResult",
     "PlanOutcome", "PlannerConfig", "SCENE_NAMES", "SensorConfig", "Session", "SessionError", "estimate",
     "estimate_local_arrays", "load_estimation_config", "load_planner_config", "method_names", "open_session",
@@ -113,6 +115,16 @@ def read_results(session: Session, method: str) -> MethodResult:
     res = session.read_results(method)
     source = str(session.results_dir(method) / "report.json")
     return MethodResult(method, res.params, res.flags, MethodReport.from_json(res.report, source=source))
+
+
+EXPORT_FORMATS = FORMATS
+
+
+def export(session: Session, method: str, format: str, out: str | Path, *, lamp: int | None = None,  # noqa: A002
+           column: int = 0, upright: bool = False) -> ExportResult:
+    """Write a method's result with the range-derived surface as ply, obj, gltf or mitsuba into the new folder
+    `out` (never overwritten), as `refscan export` does (docs/export.md)."""
+    return export_session(session, method, format, out, lamp=lamp, column=column, upright=upright)
 
 
 def estimate_local_arrays(points: np.ndarray, normals: np.ndarray, view: np.ndarray, lamp_positions: np.ndarray,

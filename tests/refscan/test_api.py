@@ -68,3 +68,12 @@ def test_arrays_of_the_wrong_shape_are_named():
 def test_every_public_name_is_documented_in_docs_api_md():
     assert (ROOT / "docs" / "api.md").read_text(encoding="utf-8") == api_markdown()
     assert all(f"`{name}" in api_markdown() for name in refscan.__all__)
+
+
+def test_export_writes_a_result_another_reader_opens(example, tmp_path):
+    import trimesh
+
+    session = refscan.open_session(Path(example["local"].report.session))
+    done = refscan.export(session, "local", "ply", tmp_path / "ply")
+    mesh = trimesh.load(done.out / done.files[0], process=False)
+    assert done.format == "ply" and len(mesh.vertices) == done.vertices > 0
