@@ -36,7 +36,7 @@ class ColourRange:
         """The colour bar's label: the quantity, and the clip when there is one."""
         if self.above <= 0:
             return name
-        return f"{name}\nclipped at the {CLIP_PERCENTILE:g}th percentile ({100 * self.above:.1f}% of pixels above)"
+        return f"{name}\nclipped at the {CLIP_PERCENTILE:g}th pct.: {100 * self.above:.1f}% above"
 
 
 def robust_range(values: np.ndarray, *, percentile: float = CLIP_PERCENTILE) -> ColourRange:

@@ -185,7 +185,7 @@ def test_colour_bars_end_at_the_robust_percentile_and_say_how_much_is_clipped():
     values = np.concatenate([np.linspace(0.0, 0.5, 995), np.full(5, 6.0), [np.nan]])
     rng = robust_range(values)
     assert 0.5 <= rng.vmax < 0.6 and abs(rng.above - 0.005) < 1e-9      # the five outliers lie above the bar
-    assert "clipped at the 99.5th percentile (0.5% of pixels above)" in rng.label("rho_s")
+    assert rng.label("rho_s") == "rho_s\nclipped at the 99.5th pct.: 0.5% above"
     assert robust_range(np.linspace(0, 1, 10)).label("sigma") == "sigma"          # nothing above: no clip said
 
 
