@@ -202,6 +202,10 @@ class Renderer:
         r[self._hit_idx] = -np.einsum("ij,ij->i", pts[:, :2], self._dirs[self._hit_idx, :2])
         return r.reshape(self.shape)
 
+    def true_normals(self) -> np.ndarray:
+        """Unit normal [R, C, 3] of the true surface at each pixel's hit, facing the camera (NaN: no hit)."""
+        return np.where(self.primary.hit[:, None], self.primary.normals, np.nan).reshape(self.shape + (3,))
+
     def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ground-truth rho_d [R,C,3], rho_s [R,C,3], sigma [R,C] at each pixel's surface point (NaN: no surface)."""
         rho_d, rho_s, sigma = self._mats

@@ -13,11 +13,16 @@ import trimesh
 MaterialOut = tuple[np.ndarray, np.ndarray, np.ndarray]
 Material = Callable[[np.ndarray, np.ndarray, np.ndarray], MaterialOut]
 
-SCENE_NAMES: tuple[str, ...] = ("sphere", "vase", "vfold", "vfold-glossy", "duck", "spot", "vgroove")
+SCENE_NAMES: tuple[str, ...] = ("sphere", "vase", "vfold", "vfold-glossy", "duck", "spot", "vgroove", "facets",
+                                "grooves")
 
 SPOT_DIR = Path(__file__).parent / "data" / "spot"
 GREY = (0.5, 0.5, 0.5)
 VASE_FILLET_Z = 0.004  # height of the rounded rims between the vase's side and its flat caps
+VASE_FILLET_R = 0.006  # radial width of those rims
+# Hits this close (m) in height to a flat cap of a body of revolution are on the cap, not on its profile: a cap hit
+# is at the cap's height to rounding (~1e-17 m), and the profile meets the cap tangentially there.
+CAP_EPS = 1e-9
 
 
 @dataclass(frozen=True)
@@ -42,7 +47,8 @@ class Scene:
     convex: bool
     material: Material
     # exact surface of revolution behind a faceted mesh: (r(z), z_lo, z_hi); hits with z_lo <= z <= z_hi are
-    # moved onto it radially and shaded with its exact normal, so range and shading match the smooth body
+    # moved onto it radially and shaded with its exact normal (from the slope of r), so range and shading match
+    # the exact body; hits outside [z_lo, z_hi] (flat caps) keep their face's normal
     revolution: tuple[Callable[[np.ndarray], np.ndarray], float, float] | None = None
     # exact ellipsoids behind a mesh of icospheres: the renderer intersects these instead of the mesh
     ellipsoids: tuple[Ellipsoid, ...] = ()
@@ -66,6 +72,8 @@ def get_scene(name: str) -> Scene:
         "duck": _duck_scene,
         "spot": _spot_scene,
         "vgroove": _vgroove_scene,
+        "facets": _facets_scene,
+        "grooves": _grooves_scene,
     }
     if name not in builders:
         raise UnknownSceneError(f"unknown scene {name!r}; choose one of: {', '.join(SCENE_NAMES)}")
@@ -208,7 +216,7 @@ def _bezier(p0: np.ndarray, c: np.ndarray, p2: np.ndarray, n: int) -> np.ndarray
 
 def _vase_profile(z0: float, z1: float, n_side: int) -> np.ndarray:
     """The closed (r, z) profile from the bottom pole to the top pole, flat caps with rounded rims."""
-    fillet_r, fillet_z, n_fillet = 0.006, VASE_FILLET_Z, 6
+    fillet_r, fillet_z, n_fillet = VASE_FILLET_R, VASE_FILLET_Z, 6
     zs = np.linspace(z0 + fillet_z, z1 - fillet_z, n_side + 1)
     side = np.column_stack([_vase_radius(zs, z0, z1), zs])
     r_end = float(_vase_radius(z0, z0, z1))  # r(z0) == r(z1) by symmetry
@@ -242,6 +250,22 @@ def _revolve(profile: np.ndarray, n_theta: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices, np.vstack(faces), process=False)
 
 
+def _vase_profile_radius(z: np.ndarray, z0: float, z1: float) -> np.ndarray:
+    """The vase's exact r(z) over [z0, z1]: the side r(z), and on each rim the quadratic Bezier of _vase_profile.
+
+    On the bottom rim z = z0 + s^2 FILLET_Z (s from 0 at the cap to 1 at the side) and r is the Bezier at s; the
+    top rim mirrors it. The rims meet the caps tangentially (the profile's normal there is the cap's).
+    """
+    z = np.asarray(z, np.float64)
+    r_end, r_side = float(_vase_radius(z0, z0, z1)), float(_vase_radius(z0 + VASE_FILLET_Z, z0, z1))
+    out = _vase_radius(z, z0, z1)
+    for z_cap, sign in ((z0, 1.0), (z1, -1.0)):
+        s = np.sqrt(np.clip(sign * (z - z_cap) / VASE_FILLET_Z, 0.0, 1.0))
+        rim = (1 - s) ** 2 * (r_end - VASE_FILLET_R) + 2 * s * (1 - s) * r_end + s**2 * r_side
+        out = np.where(sign * (z - z_cap) < VASE_FILLET_Z, rim, out)
+    return out
+
+
 def _vase_scene() -> Scene:
     """A convex vase of revolution with coloured horizontal bands and a uniform specular lobe."""
     z0, z1 = 0.02, 0.28
@@ -261,10 +285,10 @@ def _vase_scene() -> Scene:
         description="convex vase of revolution, 5 coloured horizontal bands, uniform grey gloss",
         mesh=mesh,
         sphere=None,
-        smooth_normals=True,
+        smooth_normals=False,
         convex=True,
         material=_banded_material(edges, colours, (0.2, 0.2, 0.2), 0.15),
-        revolution=(lambda z: _vase_radius(z, z0, z1), z0 + VASE_FILLET_Z, z1 - VASE_FILLET_Z),
+        revolution=(lambda z: _vase_profile_radius(z, z0, z1), z0 + CAP_EPS, z1 - CAP_EPS),
     )
 
 
@@ -354,6 +378,122 @@ def _vgroove_scene() -> Scene:
         smooth_normals=False,
         convex=False,
         material=_labelled_material(labels, rho_d, np.zeros((3, 3)), np.full(3, 0.10)),
+    )
+
+
+# ---------------------------------------------------------------- facets: a flat-shaded low-poly star
+
+
+# (z, scale of the star, twist in units of half a star point) of each tier, bottom to top: narrow chamfers next to
+# the caps (facets 3-5 rows tall at 128x128), the waist at z = 0.14 folds inwards (a concave ring of edges), the
+# tiers at 0.08 and 0.20 outwards (convex rings); the twist splits each side quad into two triangles that meet at an
+# edge (convex or concave).
+_FACET_TIERS = ((0.02, 0.6, 0.0), (0.028, 0.75, 0.0), (0.08, 1.0, 0.5), (0.14, 0.78, 0.0), (0.20, 1.0, 0.5),
+                (0.27, 0.75, 0.0), (0.28, 0.6, 0.0))
+_FACET_COLOURS = np.array([[0.80, 0.35, 0.20], [0.25, 0.45, 0.75], [0.85, 0.75, 0.30], [0.30, 0.65, 0.35],
+                           [0.70, 0.30, 0.55], [0.40, 0.70, 0.70], [0.90, 0.55, 0.25]])
+FACET_POINTS, FACET_R_OUT, FACET_R_IN = 7, 0.13, 0.08   # star points; outer and inner radius at scale 1
+
+
+def _star_tiers(tiers: tuple, points: int, r_out: float, r_in: float) -> np.ndarray:
+    """Vertices [T, 2*points, 3] of a star polygon (alternating outer and inner corners, counter-clockwise) per tier."""
+    k = np.arange(2 * points)
+    radius = np.where(k % 2 == 0, r_out, r_in)
+    out = []
+    for z, scale, twist in tiers:
+        a = np.pi * (k + twist) / points
+        out.append(np.column_stack([scale * radius * np.cos(a), scale * radius * np.sin(a), np.full(len(k), z)]))
+    return np.stack(out)
+
+
+def _star_mesh(ring: np.ndarray) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """A closed mesh over star tiers [T, K, 3]: two triangles per side quad, a fan on each flat end cap.
+
+    Labels: 2*(tier band) + (0 on the faces that start at an outer corner, 1 at an inner one); both caps 2*(T-1).
+    """
+    n_t, n_k, _ = ring.shape
+    idx = np.arange(n_t * n_k).reshape(n_t, n_k)
+    m = np.arange(n_k)
+    faces, labels = [], []
+    for t in range(n_t - 1):
+        a, b, c, d = idx[t, m], idx[t, (m + 1) % n_k], idx[t + 1, (m + 1) % n_k], idx[t + 1, m]
+        faces += [np.column_stack([a, b, c]), np.column_stack([a, c, d])]
+        labels += [2 * t + m % 2] * 2
+    bottom, top = n_t * n_k, n_t * n_k + 1
+    faces += [np.column_stack([np.full(n_k, bottom), idx[0, (m + 1) % n_k], idx[0, m]]),
+              np.column_stack([np.full(n_k, top), idx[-1, m], idx[-1, (m + 1) % n_k]])]
+    cap = 2 * (n_t - 1)
+    labels += [np.full(n_k, cap), np.full(n_k, cap)]
+    vertices = np.vstack([ring.reshape(-1, 3), [0, 0, ring[0, 0, 2]], [0, 0, ring[-1, 0, 2]]])
+    return trimesh.Trimesh(vertices, np.vstack(faces), process=False), np.concatenate(
+        [np.broadcast_to(lab, (n_k,)) for lab in labels])
+
+
+def _facets_scene() -> Scene:
+    """A low-poly star prism of flat facets (3 to 30 pixels at 128x128), convex and concave edges, face normals."""
+    mesh, labels = _star_mesh(_star_tiers(_FACET_TIERS, FACET_POINTS, FACET_R_OUT, FACET_R_IN))
+    n = int(labels.max()) + 1   # 2 groups per band (faces from outer / inner corners), then the end caps
+    palette = np.vstack([_FACET_COLOURS[np.arange(n - 1) % len(_FACET_COLOURS)], [GREY]])
+    return Scene(
+        name="facets",
+        description=f"low-poly {FACET_POINTS}-point star of {len(mesh.faces)} flat facets in {len(_FACET_TIERS) - 1} "
+                    "tiers (concave star corners, a concave waist, twisted quads), colour per facet group, gloss; "
+                    "face normals",
+        mesh=mesh,
+        sphere=None,
+        smooth_normals=False,
+        convex=False,
+        material=_labelled_material(labels, palette, np.full((n, 3), 0.2), np.full(n, 0.15)),
+    )
+
+
+# ---------------------------------------------------------------- grooves: sharp steps and grooves of revolution
+
+
+# The side profile (z, r), bottom to top, straight segments meeting at sharp creases: a cylinder, a 45-degree V
+# groove (concave bottom, convex lips), a steep step out, a square-ish groove, a steep step in, a cylinder.
+_GROOVE_PROFILE = np.array([
+    (0.020, 0.100), (0.050, 0.100), (0.065, 0.085), (0.080, 0.100), (0.110, 0.100), (0.120, 0.120),
+    (0.150, 0.120), (0.154, 0.105), (0.176, 0.105), (0.180, 0.120), (0.220, 0.120), (0.230, 0.090),
+    (0.280, 0.090),
+])
+GROOVE_SECTORS = 16        # colour sectors round the axis
+GROOVE_PHASE = 0.1         # rad: sector edges sit between the columns of the usual power-of-two scan widths
+GROOVE_BANDS_Z = np.array([0.035, 0.095, 0.135, 0.165, 0.200, 0.255])  # colour band edges, off the creases
+
+
+def _grooves_material(rho_s: tuple, sigma: float) -> Material:
+    """Albedo in sharp-edged patches: GROOVE_SECTORS sectors in phi times the bands of GROOVE_BANDS_Z."""
+    palette = np.array([[0.85, 0.80, 0.70], [0.15, 0.20, 0.45], [0.75, 0.30, 0.15], [0.25, 0.60, 0.30],
+                        [0.90, 0.70, 0.20], [0.40, 0.15, 0.35]])
+    uniform = _uniform_material(GREY, rho_s, sigma)
+
+    def material(prim_ids: np.ndarray, bary: np.ndarray, points: np.ndarray) -> MaterialOut:
+        _, rs, sg = uniform(prim_ids, bary, points)
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        phi = np.mod(np.arctan2(p[:, 1], p[:, 0]) - GROOVE_PHASE, 2 * np.pi)
+        sector = np.floor(phi / (2 * np.pi / GROOVE_SECTORS)).astype(np.int64) % GROOVE_SECTORS
+        band = np.searchsorted(GROOVE_BANDS_Z, p[:, 2])
+        return palette[(sector % 2 + 2 * band) % len(palette)], rs, sg
+
+    return material
+
+
+def _grooves_scene() -> Scene:
+    """A body of revolution with sharp V grooves and steps all round (exact profile) and a sharp-edged texture."""
+    z, r = _GROOVE_PROFILE[:, 0], _GROOVE_PROFILE[:, 1]
+    profile = np.vstack([[0.0, z[0]], np.column_stack([r, z]), [0.0, z[-1]]])
+    mesh = _revolve(profile, n_theta=256)
+    return Scene(
+        name="grooves",
+        description="body of revolution with a V groove, a square groove and steep steps (sharp convex and concave "
+                    "creases all round), albedo in sharp-edged sectors and bands, gloss; exact profile normals",
+        mesh=mesh,
+        sphere=None,
+        smooth_normals=False,
+        convex=False,
+        material=_grooves_material((0.15, 0.15, 0.15), 0.12),
+        revolution=(lambda zz: np.interp(zz, z, r), float(z[0]) + CAP_EPS, float(z[-1]) - CAP_EPS),
     )
 
 

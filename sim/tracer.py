@@ -10,6 +10,10 @@ from estimation.core.brdf import dot, normalize
 from estimation.core.raycast import RayCaster, surface_offset
 from sim.scenes import Scene
 
+# Step (m) of the central difference that gives dr/dz of a surface of revolution: far below a pixel, far above
+# rounding; one-sided where it would leave [z_lo, z_hi], so a profile defined only there is never evaluated outside.
+REVOLUTION_STEP = 1e-6
+
 
 @dataclass(frozen=True)
 class SurfaceHits:
@@ -106,15 +110,16 @@ class SceneTracer:
 
 
 def _onto_revolution(rev: tuple, points: np.ndarray, normals: np.ndarray, hit: np.ndarray):
-    """Move hits on a faceted surface of revolution radially onto r(z), with the exact normal there."""
+    """Move hits on a faceted surface of revolution radially onto r(z), with the exact normal there (RIG.md rays
+    cross the axis, so for camera rays the radial move is the exact intersection)."""
     radius, z_lo, z_hi = rev
     rxy = np.hypot(points[:, 0], points[:, 1])
     on = hit & (points[:, 2] >= z_lo) & (points[:, 2] <= z_hi) & (rxy > 0)
     if not on.any():
         return points, normals
     z = points[on, 2]
-    h = 1e-6
-    slope = (radius(z + h) - radius(z - h)) / (2 * h)
+    lo, hi = np.maximum(z - REVOLUTION_STEP, z_lo), np.minimum(z + REVOLUTION_STEP, z_hi)
+    slope = (radius(hi) - radius(lo)) / (hi - lo)
     e_r = points[on, :2] / rxy[on, None]
     pts, nrm = points.copy(), normals.copy()
     pts[on, :2] = radius(z)[:, None] * e_r

@@ -20,7 +20,7 @@ from app.configs import rig_for
 from app.image_size import check_fits, check_side
 from app.methods.method_report import ImageError, MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
-from app.quality import bench, bench_acquire, sweep
+from app.quality import bench, bench_acquire, geometry_check, sweep
 from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
 from estimation.core.rig import MIN_COLS, MIN_ROWS
@@ -113,6 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", metavar="SESSION_OR_SCENE", help="sweep every method's quality knob on a recorded "
                    "session (left untouched) or a simulated scene: wall time and errors per setting")
     p.add_argument("--plot", help="with --sweep: the error-against-run-time plot (PNG)")
+    p.add_argument("--geometry", action="store_true", help="the direct model at the true parameters on the "
+                   "range-derived surface against the simulator's direct render, every scene (docs/simulator.md)")
+    p.add_argument("--geometry-size", type=int, default=geometry_check.GEOMETRY_SIZE,
+                   help=f"rows and columns of the --geometry scans (default {geometry_check.GEOMETRY_SIZE})")
 
     p = sub.add_parser("gui", help="the operator GUI (PySide6); --screenshot renders one view to a PNG")
     p.add_argument("session", nargs="?", help="a recorded session to open")
@@ -283,9 +287,14 @@ def check_bench_numbers(size: int, repeat: int) -> None:
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
+    """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire, --geometry; all but --sweep when none
+    is given)."""
     check_bench_numbers(a.size, a.repeat)
-    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
+    if a.geometry:
+        if a.geometry_size < MIN_COLS:
+            raise UsageError(f"--geometry-size {a.geometry_size} is invalid; expected an integer >= {MIN_COLS}")
+        check_fits(rig_for(None).with_size(a.geometry_size, a.geometry_size))
+    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep or a.geometry)
     result: dict = {"machine": bench.machine()}
     parts = [
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
@@ -295,6 +304,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
                                                               photons=parse_photon_settings(a.photons)),
          bench.format_estimate),
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
+        ("geometry", a.geometry, lambda: geometry_check.bench_geometry(rig_for(None), size=a.geometry_size),
+         geometry_check.format_geometry),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
          sweep.format_sweep),
     ]
