@@ -144,3 +144,51 @@ def test_truth_maps_are_nan_off_the_object_and_finite_on_it():
     on = np.isfinite(rng_img)
     assert np.isfinite(rho_d[on]).all() and np.isnan(rho_d[~on]).all()
     assert np.isfinite(sigma[on]).all() and (sigma[on] > 0).all()
+
+
+def test_true_normals_are_unit_where_rays_hit_and_nan_where_they_miss():
+    r = Renderer(get_scene("sphere"), SMALL)
+    n = r.true_normals()
+    hit = np.isfinite(r.range_image())
+    assert n.shape == (48, 48, 3)
+    np.testing.assert_allclose(np.linalg.norm(n[hit], axis=1), 1.0, rtol=1e-12)
+    assert np.isnan(n[~hit]).all() and (~hit).any()
+
+
+def test_sphere_true_normals_are_radial_at_the_range_points():
+    rig = SMALL
+    r = Renderer(get_scene("sphere"), rig)
+    (cx, cy, cz), rad = get_scene("sphere").sphere
+    rng = r.range_image()
+    o, d = camera_rays(rig)
+    p = rng[..., None] * -d
+    p[..., 2] = o[..., 2]
+    hit = np.isfinite(rng)
+    np.testing.assert_allclose(r.true_normals()[hit], ((p - [cx, cy, cz]) / rad)[hit], atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["vfold", "vgroove", "facets"])
+def test_flat_faced_scenes_are_shaded_with_the_face_normal_of_the_hit(name):
+    scene = get_scene(name)
+    r = Renderer(scene, SMALL)
+    hit = r.primary.hit
+    face_n = scene.mesh.face_normals[r.primary.prim[hit]]
+    n = r.true_normals().reshape(-1, 3)[hit]
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", n, face_n)), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["vase", "grooves"])
+def test_range_and_true_normals_describe_the_same_profile(name):
+    # a finely sampled column: the range's slope dr/dz between rows against the normals' -n_z / n_r there
+    rig = RigConfig(n_rows=3000, n_cols=4)
+    r = Renderer(get_scene(name), rig)
+    rng, n = r.range_image()[:, 0], r.true_normals()[:, 0]
+    z = rig.z_min + (np.arange(rig.n_rows) + 0.5) * (rig.z_max - rig.z_min) / rig.n_rows
+    slope = np.diff(rng) / np.diff(z)
+    with np.errstate(invalid="ignore"):
+        from_normals = -n[:, 2] / n[:, 0]
+    mid = 0.5 * (from_normals[1:] + from_normals[:-1])
+    # pairs of rows on one smooth piece: both ends exist and their normals agree (no crease between them)
+    smooth = np.isfinite(slope) & np.isfinite(mid) & (np.abs(from_normals[1:] - from_normals[:-1]) < 0.05)
+    assert smooth.sum() > 2000
+    np.testing.assert_allclose(np.arctan(slope[smooth]), np.arctan(mid[smooth]), atol=np.radians(0.1))

@@ -8,7 +8,18 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.scenes import SCENE_NAMES, Scene, UnknownSceneError, get_scene, srgb_to_linear
+from estimation.core.rig import RigConfig
+from sim.render import Renderer
+from sim.scenes import (
+    GROOVE_BANDS_Z,
+    GROOVE_PHASE,
+    GROOVE_SECTORS,
+    SCENE_NAMES,
+    Scene,
+    UnknownSceneError,
+    get_scene,
+    srgb_to_linear,
+)
 
 CONVEX = ("sphere", "vase")
 
@@ -98,7 +109,7 @@ def test_face_lookup_material_rejects_prim_ids_outside_the_mesh(name):
         scene(name).material(np.array([-1]), np.zeros((1, 2)), np.zeros((1, 3)))
 
 
-@pytest.mark.parametrize("name", ["sphere", "vase", "vfold", "vfold-glossy", "vgroove"])
+@pytest.mark.parametrize("name", ["sphere", "vase", "vfold", "vfold-glossy", "vgroove", "facets", "grooves"])
 def test_mesh_is_watertight_with_outward_faces(name):
     mesh = scene(name).mesh
     assert mesh.is_watertight and mesh.is_winding_consistent
@@ -274,6 +285,66 @@ def test_convex_flag_matches_the_geometry(name):
     mesh = scene(name).mesh
     ratio = mesh.volume / mesh.convex_hull.volume
     assert scene(name).convex == (ratio > 0.995)
+
+
+def crease_angles(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Dihedral angles (degrees) of the mesh's convex and of its concave edges."""
+    ang = np.degrees(mesh.face_adjacency_angles)
+    convex = mesh.face_adjacency_convex
+    return ang[convex], ang[~convex]
+
+
+@pytest.mark.parametrize("name,sharp", [("facets", 20.0), ("grooves", 40.0)])
+def test_sharp_featured_scenes_have_sharp_convex_and_concave_edges(name, sharp):
+    convex, concave = crease_angles(scene(name).mesh)
+    assert (convex > sharp).sum() >= 14 and (concave > sharp).sum() >= 14
+
+
+def test_facets_are_few_flat_faces():
+    mesh = scene("facets").mesh
+    assert len(mesh.faces) < 300
+    assert len(np.unique(np.round(mesh.face_normals, 9), axis=0)) > 100
+
+
+def test_facets_span_3_to_30_pixels_at_128x128():
+    s = scene("facets")
+    r = Renderer(s, RigConfig(n_rows=128, n_cols=128))
+    hit = r.primary.hit
+    # one planar facet = the triangles with the same plane (a planar side quad is two triangles)
+    planes = np.round(np.column_stack([s.mesh.face_normals, np.einsum("ij,ij->i", s.mesh.face_normals,
+                                                                      s.mesh.triangles_center)]), 9)
+    _, facet = np.unique(planes, axis=0, return_inverse=True)
+    pix_facet = np.full(128 * 128, -1)
+    pix_facet[hit] = facet.ravel()[r.primary.prim[hit]]
+    pix_facet = pix_facet.reshape(128, 128)
+    spans = []
+    for f in np.unique(pix_facet[pix_facet >= 0]):
+        i, j = np.nonzero(pix_facet == f)
+        cols = np.unique(j)
+        gaps = np.diff(np.concatenate([cols, [cols[0] + 128]]))
+        spans.append((np.ptp(i) + 1, 128 - gaps.max() + 1))   # rows, columns (round the wrap)
+    spans = np.array(spans)
+    assert len(spans) > 80
+    assert spans.min() >= 3 and spans.max() <= 30
+
+
+def test_grooves_albedo_changes_abruptly_across_sector_edges():
+    s = scene("grooves")
+    edge = GROOVE_PHASE + 2 * np.pi / GROOVE_SECTORS * np.arange(GROOVE_SECTORS)
+    both = np.concatenate([edge - 1e-7, edge + 1e-7])
+    points = np.column_stack([0.1 * np.cos(both), 0.1 * np.sin(both), np.full(len(both), 0.04)])
+    rho_d, _, _ = s.material(np.zeros(len(both), np.int64), np.zeros((len(both), 2)), points)
+    n = GROOVE_SECTORS
+    assert np.abs(rho_d[:n] - rho_d[n:]).max(axis=1).min() > 0.2
+
+
+def test_grooves_albedo_changes_abruptly_across_height_bands():
+    s = scene("grooves")
+    z = np.concatenate([GROOVE_BANDS_Z - 1e-7, GROOVE_BANDS_Z + 1e-7])
+    points = np.column_stack([np.full(len(z), 0.1), np.zeros(len(z)), z])
+    rho_d, _, _ = s.material(np.zeros(len(z), np.int64), np.zeros((len(z), 2)), points)
+    k = len(GROOVE_BANDS_Z)
+    assert np.abs(rho_d[:k] - rho_d[k:]).max(axis=1).min() > 0.2
 
 
 def test_srgb_to_linear_matches_the_standard():

@@ -166,7 +166,9 @@ def test_sim_lab_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
 
 @pytest.mark.parametrize("bad,named", [(["--estimate", "--size", "0"], "--size 0"),
                                        (["--estimate", "--size", "100000"], "100000x100000"),
-                                       (["--sim", "--repeat", "0"], "--repeat 0")])
+                                       (["--sim", "--repeat", "0"], "--repeat 0"),
+                                       (["--geometry", "--geometry-size", "2"], "--geometry-size 2"),
+                                       (["--geometry", "--geometry-size", "100000"], "100000x100000")])
 def test_bench_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
     code, out, err = run(capsys, "bench", *bad)
     assert code == 2 and err.count("\n") == 1 and named in err and out == ""
