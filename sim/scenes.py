@@ -43,6 +43,9 @@ class Scene:
     description: str
     mesh: trimesh.Trimesh
     sphere: tuple[tuple[float, float, float], float] | None
+    # True: shade with area-weighted vertex normals interpolated across each triangle, for a mesh that stands for a
+    # smooth object it cannot describe exactly (spot); False: the true normal of the hit surface, i.e. the face
+    # normal, or the analytic one (sphere, ellipsoids, revolution). docs/simulator.md lists each scene's.
     smooth_normals: bool
     convex: bool
     material: Material
