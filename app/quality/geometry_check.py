@@ -65,6 +65,7 @@ def relative_error(model: np.ndarray, simulated: np.ndarray) -> np.ndarray:
 
 
 def _tolerance_key(tol: float) -> str:
+    """0.005 -> '0.5%', the key of a tolerance in `within`."""
     return f"{100 * tol:g}%"
 
 

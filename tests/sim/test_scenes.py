@@ -103,7 +103,7 @@ def test_sphere_is_given_analytically_matching_its_mesh():
     np.testing.assert_allclose(np.linalg.norm(s.mesh.vertices - centre, axis=1), radius, rtol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["vfold", "duck", "spot"])
+@pytest.mark.parametrize("name", ["vfold", "duck", "spot", "facets"])
 def test_face_lookup_material_rejects_prim_ids_outside_the_mesh(name):
     with pytest.raises(ValueError):
         scene(name).material(np.array([-1]), np.zeros((1, 2)), np.zeros((1, 3)))

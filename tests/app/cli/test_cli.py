@@ -122,6 +122,16 @@ def test_estimate_on_the_smallest_session_writes_every_method_s_results(tmp_path
     assert Session.open(out).results_methods() == ["local", "photon", "radiosity"]
 
 
+@pytest.mark.parametrize("scene", ["facets", "grooves"])
+def test_the_sharp_featured_scenes_simulate_and_estimate_at_64x64(tmp_path, capsys, scene):
+    out = tmp_path / scene
+    assert run(capsys, "simulate", "--scene", scene, "--lamps", "5,17,29,41,47,54", "--out", str(out), "--rows", "64",
+               "--cols", "64", "--spp", "2", "--bounces", "1")[0] == 0
+    code, stdout, err = run(capsys, "estimate", str(out))
+    assert code == 0, err
+    assert Session.open(out).results_methods() == ["local"] and "rho_d err" in stdout
+
+
 def test_estimate_refuses_a_results_folder_that_is_a_symlink(small_session, tmp_path, capsys):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
