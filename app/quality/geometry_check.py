@@ -44,6 +44,7 @@ class GeometryCheck:
     rel_max: float
     worst: tuple[dict, ...]      # {"lamp", "row", "col", "rel", "simulated", "model"}, worst first
     normal_error_deg: dict[str, float]   # range-derived normal vs the simulator's true normal: median, p90, p99, max
+    normal_error_interior_deg: dict[str, float]   # the same over points away from depth edges (obs.interior)
     seconds: float
 
     def to_json(self) -> dict:
@@ -52,7 +53,7 @@ class GeometryCheck:
                 "lit_without_point": self.lit_without_point, "model_only": self.model_only,
                 "within": self.within, "rel_median": self.rel_median, "rel_p90": self.rel_p90,
                 "rel_max": self.rel_max, "worst": list(self.worst), "normal_error_deg": self.normal_error_deg,
-                "seconds": self.seconds}
+                "normal_error_interior_deg": self.normal_error_interior_deg, "seconds": self.seconds}
 
 
 def relative_error(model: np.ndarray, simulated: np.ndarray) -> np.ndarray:
@@ -73,6 +74,13 @@ def normal_error_deg(estimated: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Angle in degrees between unit normals [..., 3] (atan2 of |a x b| and a.b, accurate at small angles)."""
     cross = np.linalg.norm(np.cross(estimated, true), axis=-1)
     return np.degrees(np.arctan2(cross, np.einsum("...k,...k", estimated, true)))
+
+
+def _angle_stats(ang: np.ndarray) -> dict[str, float]:
+    """Median, 90th, 99th percentile and max of the finite angles (degrees); zeros when there are none."""
+    ang = ang[np.isfinite(ang)]
+    return {k: round(float(np.percentile(ang, q)), 4) if ang.size else 0.0
+            for k, q in (("median", 50), ("p90", 90), ("p99", 99), ("max", 100))}
 
 
 def _session_of(renderer: Renderer, path: Path, lamps: Sequence[int]) -> tuple[Session, np.ndarray]:
@@ -127,7 +135,6 @@ def check_scene(name: str, rig: RigConfig, *, lamps: Sequence[int] = GEOMETRY_LA
                         "model": round(float(model[p_idx[k], n_idx[k]].sum()), 6)} for k in order)
     true_n = renderer.true_normals().reshape(-1, 3)[px]
     ang = normal_error_deg(prep.obs.normals, true_n)
-    ang = ang[np.isfinite(ang)]
     share = {_tolerance_key(t): round(float((rel_lit <= t).mean()), 5) if rel_lit.size else 0.0 for t in TOLERANCES}
     stat = (lambda q: round(float(np.percentile(rel_lit, q)), 6)) if rel_lit.size else (lambda q: 0.0)
     return GeometryCheck(
@@ -136,8 +143,7 @@ def check_scene(name: str, rig: RigConfig, *, lamps: Sequence[int] = GEOMETRY_LA
         lit_without_point=int(((sim_all > 0).any(-1) & ~on_point).sum()),
         model_only=int(((model > 0).any(-1) & ~(sim > 0).any(-1)).sum()), within=share,
         rel_median=stat(50), rel_p90=stat(90), rel_max=stat(100), worst=worst_rows,
-        normal_error_deg={k: round(float(np.percentile(ang, q)), 4) if ang.size else 0.0
-                          for k, q in (("median", 50), ("p90", 90), ("p99", 99), ("max", 100))},
+        normal_error_deg=_angle_stats(ang), normal_error_interior_deg=_angle_stats(ang[prep.obs.interior]),
         seconds=round(time.perf_counter() - t0, 3))
 
 

@@ -72,8 +72,9 @@ def test_bench_geometry_gives_the_documented_keys_and_a_table():
     assert res["size"] == "32x32" and res["tolerances"] == ["0.5%", "1%", "2%"]
     entry = res["scenes"]["grooves"]
     assert set(entry) == {"size", "lamps", "surface_points", "lit", "lit_without_point", "model_only", "within",
-                          "rel_median", "rel_p90", "rel_max", "worst", "normal_error_deg", "seconds"}
-    assert set(entry["normal_error_deg"]) == {"median", "p90", "p99", "max"}
+                          "rel_median", "rel_p90", "rel_max", "worst", "normal_error_deg", "normal_error_interior_deg",
+                          "seconds"}
+    assert set(entry["normal_error_deg"]) == set(entry["normal_error_interior_deg"]) == {"median", "p90", "p99", "max"}
     text = format_geometry(res)
     assert "sphere" in text and "grooves" in text and "<=0.5%" in text
 
