@@ -14,9 +14,13 @@ MaterialOut = tuple[np.ndarray, np.ndarray, np.ndarray]
 Material = Callable[[np.ndarray, np.ndarray, np.ndarray], MaterialOut]
 
 SCENE_NAMES: tuple[str, ...] = ("sphere", "vase", "vfold", "vfold-glossy", "duck", "spot", "vgroove", "facets",
-                                "grooves")
+                                "grooves", "spot-smooth")
 
 SPOT_DIR = Path(__file__).parent / "data" / "spot"
+SPOT_RHO_S, SPOT_SIGMA = (0.15, 0.15, 0.15), 0.15
+# Loop levels of spot-smooth: two (as issue 21 measured) bring the interpolated normal to a median 0.73 degrees of
+# the hit triangle's own at 128x128 (3.46 on spot); a third halves that again at 4x the triangles (375k).
+SPOT_SMOOTH_LEVELS = 2
 GREY = (0.5, 0.5, 0.5)
 VASE_FILLET_Z = 0.004  # height of the rounded rims between the vase's side and its flat caps
 VASE_FILLET_R = 0.006  # radial width of those rims
@@ -77,6 +81,7 @@ def get_scene(name: str) -> Scene:
         "vgroove": _vgroove_scene,
         "facets": _facets_scene,
         "grooves": _grooves_scene,
+        "spot-smooth": _spot_smooth_scene,
     }
     if name not in builders:
         raise UnknownSceneError(f"unknown scene {name!r}; choose one of: {', '.join(SCENE_NAMES)}")
@@ -154,14 +159,13 @@ def _banded_material(z_edges: np.ndarray, colours: np.ndarray, rho_s: tuple, sig
     return material
 
 
-def _texture_material(uv: np.ndarray, faces: np.ndarray, albedo: np.ndarray, rho_s: tuple, sigma: float) -> Material:
-    """A material whose rho_d is the albedo image [H,W,3] sampled bilinearly at the hit's UV."""
+def _texture_material(corner_uv: np.ndarray, albedo: np.ndarray, rho_s: tuple, sigma: float) -> Material:
+    """A material whose rho_d is the albedo image [H,W,3] sampled bilinearly at the hit's UV (corner_uv [F,3,2])."""
     uniform = _uniform_material(GREY, rho_s, sigma)
-    corner_uv = uv[faces]  # [F,3,2]
 
     def material(prim_ids: np.ndarray, bary: np.ndarray, points: np.ndarray) -> MaterialOut:
         _, rs, sg = uniform(prim_ids, bary, points)
-        c = corner_uv[_check_prims(prim_ids, len(faces))]
+        c = corner_uv[_check_prims(prim_ids, len(corner_uv))]
         b = np.asarray(bary, dtype=np.float64)
         hit_uv = (1 - b[:, :1] - b[:, 1:]) * c[:, 0] + b[:, :1] * c[:, 1] + b[:, 1:] * c[:, 2]
         return _sample_bilinear(albedo, hit_uv), rs, sg
@@ -589,7 +593,47 @@ def _spot_scene() -> Scene:
         sphere=None,
         smooth_normals=True,
         convex=False,
-        material=_texture_material(uv, np.asarray(mesh.faces), albedo, (0.15, 0.15, 0.15), 0.15),
+        material=_texture_material(uv[np.asarray(mesh.faces)], albedo, SPOT_RHO_S, SPOT_SIGMA),
+    )
+
+
+def _loop_subdivided(vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndarray, levels: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Loop subdivision of a closed mesh (vertices welded by position first), carrying per-corner UVs [F,3,2].
+
+    trimesh.remesh.subdivide_loop splits face f into faces 4f..4f+3 = (v0, m01, m20), (m01, v1, m12),
+    (m20, m12, v2), (m01, m12, m20), m_ab on edge ab; the UVs split the same way at the edge midpoints (within a
+    face, so the texture's seams stay where they are).
+    """
+    _, weld = np.unique(vertices, axis=0, return_inverse=True)
+    weld = weld.ravel()
+    welded = np.zeros((weld.max() + 1, 3))
+    welded[weld] = vertices
+    v, f = trimesh.remesh.subdivide_loop(welded, weld[faces], iterations=levels)
+    for _ in range(levels):
+        a, b, c = corner_uv[:, 0], corner_uv[:, 1], corner_uv[:, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        corner_uv = np.stack([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))],
+                             axis=1).reshape(-1, 3, 2)
+    return v, f, corner_uv
+
+
+def _spot_smooth_scene() -> Scene:
+    """Spot Loop-subdivided twice and smooth-shaded: the smooth cow the mesh stands for, closer to its facets."""
+    mesh, image = _load_spot(SPOT_DIR)
+    albedo = 0.9 * srgb_to_linear(np.asarray(image, dtype=np.float64) / 255.0)
+    uv = np.asarray(mesh.visual.uv, dtype=np.float64)
+    v, f, corner_uv = _loop_subdivided(np.asarray(mesh.vertices), np.asarray(mesh.faces),
+                                       uv[np.asarray(mesh.faces)], SPOT_SMOOTH_LEVELS)
+    return Scene(
+        name="spot-smooth",
+        description=f"spot Loop-subdivided {SPOT_SMOOTH_LEVELS} times ({len(f):,} triangles), smooth-shaded, the "
+                    "same texture and gloss",
+        mesh=trimesh.Trimesh(v, f, process=False),
+        sphere=None,
+        smooth_normals=True,
+        convex=False,
+        material=_texture_material(corner_uv, albedo, SPOT_RHO_S, SPOT_SIGMA),
     )
 
 

@@ -246,6 +246,28 @@ def test_spot_vertex_normals_agree_across_uv_seams():
     np.testing.assert_allclose(n, n[np.unique(weld, return_index=True)[1]][weld])
 
 
+def test_spot_smooth_carries_spot_s_texture_onto_its_subdivided_faces():
+    a, b = scene("spot"), scene("spot-smooth")
+    parent = np.arange(len(a.mesh.faces))
+    centre = 16 * parent + 15   # two Loop levels: face f -> 16f..16f+15, the last the centre of its centre
+    third = np.full((len(parent), 2), 1 / 3)
+    want = a.material(parent, third, a.mesh.triangles_center)[0]
+    got = b.material(centre, third, b.mesh.triangles_center[centre])[0]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert np.median(np.linalg.norm(b.mesh.triangles_center[centre] - a.mesh.triangles_center, axis=1)) < 5e-4
+
+
+@pytest.mark.parametrize("name,lo,hi", [("spot", 3.0, 4.0), ("spot-smooth", 0.5, 1.0)])
+def test_smooth_shading_stays_near_the_facets_the_range_sees(name, lo, hi):
+    # median angle between the shading normal and the hit triangle's own normal at 128x128 (measured 3.46, 0.73)
+    s = scene(name)
+    r = Renderer(s, RigConfig(n_rows=128, n_cols=128))
+    hit = r.primary.hit
+    face_n = s.mesh.face_normals[r.primary.prim[hit]]
+    cos = np.abs(np.einsum("ij,ij->i", r.true_normals().reshape(-1, 3)[hit], face_n))
+    assert lo < np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))) < hi
+
+
 def test_spot_stands_on_the_floor_centred_on_the_axis():
     lo, hi = scene("spot").mesh.bounds
     assert lo[2] == pytest.approx(0.0, abs=1e-12)
