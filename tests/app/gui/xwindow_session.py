@@ -22,6 +22,7 @@ def test_a_full_session_through_the_buttons_of_a_real_x_window(qtbot, make_lab, 
     connect(qtbot, w, idle)
     size = int(os.environ.get("REFSCAN_TOUR_SIZE", "0"))            # the README's screenshots: a larger scan
     if size:
+        w.views.session.object_edit.setText("duck")
         w.views.session.rows_spin.setValue(size)
         w.views.session.cols_spin.setValue(size)
         w.views.session.out_edit.setText(str(tmp_path / "s"))
