@@ -168,7 +168,7 @@ def trace_indirect(
 class Renderer:
     """Renders one scene on one rig: primary hits, range and truth are computed once and reused."""
 
-    def __init__(self, scene: Scene, rig: RigConfig, threads: int = 2) -> None:
+    def __init__(self, scene: Scene, rig: RigConfig, threads: int | None = None) -> None:
         self.scene = scene
         self.rig = rig
         self.tracer = SceneTracer(scene, threads)

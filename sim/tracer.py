@@ -30,7 +30,7 @@ class SurfaceHits:
 class SceneTracer:
     """First-hit and occlusion queries for one scene, with its shading normals."""
 
-    def __init__(self, scene: Scene, threads: int = 2) -> None:
+    def __init__(self, scene: Scene, threads: int | None = None) -> None:
         self.scene = scene
         self.sphere = scene.sphere
         analytic = scene.sphere is not None or bool(scene.ellipsoids)

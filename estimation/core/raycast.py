@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -29,22 +30,36 @@ class Hits:
         return self.prim >= 0
 
 
-class RayCaster:
-    """Embree scene over one triangle mesh; queries run in chunks on `threads` threads."""
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask; all of the machine's where there is none)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                      # not Linux: no affinity mask to read
+        return os.cpu_count() or 1
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, threads: int = 2) -> None:
+
+class RayCaster:
+    """Embree scene over one triangle mesh; queries run in chunks on `threads` threads (default: every core this
+    process may use)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, threads: int | None = None) -> None:
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
         if len(self.faces) == 0:
             raise ValueError("RayCaster: the mesh has no faces")
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(self._scene, self.vertices.astype(np.float32), self.faces.astype(np.int32))
-        self._threads = max(1, int(threads))
+        self._threads = max(1, int(threads if threads is not None else usable_cores()))
         tri = self.vertices[self.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         # Commit the BVH now (the is_committed check inside run() is not thread-safe).
         self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+
+    @property
+    def threads(self) -> int:
+        """How many threads a query runs on."""
+        return self._threads
 
     def _chunks(self, n: int) -> list[slice]:
         return [slice(s, min(s + CHUNK, n)) for s in range(0, n, CHUNK)]

@@ -45,3 +45,12 @@ def test_offset_origins_move_off_the_surface_towards_the_ray():
     out = h.ng  # leaving the surface outwards
     o = offset_origins(p, h.ng, out, 1e-5)
     assert not rc.occluded(o, out, 10.0)[0]
+
+
+def test_queries_use_every_core_the_process_may_run_on_unless_told(monkeypatch):
+    import os
+
+    m = trimesh.creation.icosphere(subdivisions=1)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)))     # a 16-core lab PC
+    assert RayCaster(m.vertices, m.faces).threads == 16
+    assert RayCaster(m.vertices, m.faces, threads=1).threads == 1
