@@ -43,11 +43,15 @@ ERRORS: dict[str, type[ConfigError]] = {RIG: RigConfigError, ESTIMATION: Estimat
 
 
 def configs_dir() -> Path:
-    """The folder of the shipped default configs (rig.toml, estimation.toml, lab-sim.toml, lab-example.toml)."""
-    try:
-        return Path(str(resources.files(DEFAULT_CONFIGS)))
-    except ModuleNotFoundError:  # a source checkout on sys.path without an install: the checkout's configs/
-        return Path(__file__).resolve().parent.parent / "configs"
+    """The folder of the shipped default configs (rig.toml, estimation.toml, lab-sim.toml, lab-example.toml).
+
+    In a source checkout (an editable install, or a git worktree on PYTHONPATH) that is the checkout's own configs/
+    beside app/, so each checkout reads its own; an installed wheel carries them as the package app.default_configs.
+    """
+    checkout = Path(__file__).resolve().parent.parent / "configs"
+    if (checkout / "rig.toml").is_file():
+        return checkout
+    return Path(str(resources.files(DEFAULT_CONFIGS)))
 
 
 def config_kind(data: Mapping[str, Any]) -> str | None:
