@@ -25,6 +25,7 @@ class SimOptions:
     bounces: int = 3
     noise: str = "default"    # "none" (exact radiance, clipped) or "default" (the rig's sensor model)
     seed: int = 0
+    renderer: str = "refscan"  # "refscan" (sim/render.py) or "mitsuba" (sim/mitsuba/, the optional extra)
 
     def __post_init__(self) -> None:
         """Every option checked by the name of its command-line flag; 0 is a value, never "the default"."""
@@ -33,6 +34,21 @@ class SimOptions:
         _check_int("--seed", self.seed, 0, "the random seed of renders and sensor noise")
         if self.noise not in ("none", "default"):
             raise ValueError(f"--noise must be 'none' or 'default', not {self.noise!r}")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"--renderer must be one of {', '.join(RENDERERS)}, not {self.renderer!r}")
+
+
+# The forward renderers a simulated session can be made with.
+RENDERERS = ("refscan", "mitsuba")
+
+
+def make_renderer(scene: Scene, rig: RigConfig, renderer: str) -> Renderer:
+    """refscan's path tracer, or Mitsuba 3's (MitsubaUnavailable, one line, when the extra is not installed)."""
+    if renderer == "mitsuba":
+        from sim.mitsuba.render import MitsubaRenderer  # lazy: Mitsuba is the optional extra refscan[mitsuba]
+
+        return MitsubaRenderer(scene, rig)
+    return Renderer(scene, rig)
 
 
 # The largest seed a session records: session.toml stores it as a TOML (64-bit signed) integer.
@@ -98,8 +114,8 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
 def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOptions, lamps: Sequence[int],
                     held_out: Sequence[int], progress: Callable[[int, int, int], None] | None) -> None:
     """The whole simulated session written into the (new, empty) directory `path`."""
+    renderer = make_renderer(scene, rig, options.renderer)
     session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed)
-    renderer = Renderer(scene, rig)
     session.write_range(renderer.range_image().astype(np.float32))
     session.write_truth(*renderer.truth())
     session.set_plan(list(lamps))
@@ -108,7 +124,8 @@ def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOption
     todo = list(lamps) + [p for p in held_out if p not in lamps]
     for k, lamp in enumerate(todo):
         img = simulated_capture(renderer, [lamp], options, lamp)
-        session.write_capture(lamp, img, spp=options.spp, bounces=options.bounces, noise=options.noise)
+        session.write_capture(lamp, img, spp=options.spp, bounces=options.bounces, noise=options.noise,
+                              renderer=options.renderer)
         session.log("capture", lamp=lamp)
         if progress:
             progress(k + 1, len(todo), lamp)

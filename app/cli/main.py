@@ -12,7 +12,7 @@ from pathlib import Path
 
 from app.acquisition import planning, scan
 from app.acquisition.devices import load_lab
-from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
+from app.acquisition.simulate import RENDERERS, SimOptions, parse_lamps, simulate_session
 from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
@@ -25,6 +25,7 @@ from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
 from estimation.core.rig import MIN_COLS, MIN_ROWS
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
+from sim.mitsuba.runtime import MitsubaUnavailable
 from sim.scenes import SCENE_NAMES
 
 # --rows/--cols help of simulate and plan (app.cli.scan words its own for scan and sim-lab).
@@ -57,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lamps", default="all", help="'all' or a comma list such as 0,5,11")
     p.add_argument("--held-out", default="", help="extra lamps captured but not used for estimation")
     p.add_argument("--out", required=True, help="new session directory")
+    p.add_argument("--renderer", choices=RENDERERS, default="refscan",
+                   help="refscan's own path tracer (default) or Mitsuba 3's path integrator (the optional extra: "
+                        'python -m pip install "refscan[mitsuba]"; docs/simulator.md)')
     _add_sim_args(p)
 
     p = sub.add_parser("info", help="print what a recorded session holds")
@@ -130,7 +134,7 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     rig = rig_for(a.rig, a.rows, a.cols)
     lamps = parse_lamps(a.lamps, rig.n_lamps)
     held = parse_lamps(a.held_out, rig.n_lamps) if a.held_out.strip() else []
-    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed)
+    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed, renderer=a.renderer)
     total = len(lamps) + len([p for p in held if p not in lamps])
     with ProgressBar(total, f"simulate {a.scene}") as bar:
         session = simulate_session(a.out, a.scene, lamps, rig, opts, held,
@@ -321,7 +325,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("refscan: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, MitsubaUnavailable) as e:
         if os.environ.get("REFSCAN_DEBUG"):
             raise
         print(f"refscan: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
