@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", metavar="SESSION_OR_SCENE", help="sweep every method's quality knob on a recorded "
                    "session (left untouched) or a simulated scene: wall time and errors per setting")
     p.add_argument("--plot", help="with --sweep: the error-against-run-time plot (PNG)")
+    p.add_argument("--crosscheck", action="store_true",
+                   help="refscan's renderer against Mitsuba 3's on every built-in scene (range, direct, GI) and their "
+                        "speed side by side (needs the extra refscan[mitsuba]; docs/simulator.md)")
 
     p = sub.add_parser("gui", help="the operator GUI (PySide6); --screenshot renders one view to a PNG")
     p.add_argument("session", nargs="?", help="a recorded session to open")
@@ -289,7 +292,7 @@ def check_bench_numbers(size: int, repeat: int) -> None:
 def cmd_bench(a: argparse.Namespace) -> int:
     """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
     check_bench_numbers(a.size, a.repeat)
-    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
+    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep or a.crosscheck)
     result: dict = {"machine": bench.machine()}
     parts = [
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
@@ -301,15 +304,24 @@ def cmd_bench(a: argparse.Namespace) -> int:
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
          sweep.format_sweep),
+        ("crosscheck", a.crosscheck, lambda: _crosscheck().run_crosscheck(rig_for(None), repeat=a.repeat),
+         lambda r: _crosscheck().format_crosscheck(r)),
     ]
     for name, asked, run, fmt in parts:
-        if asked or (every and name != "sweep"):
+        if asked or (every and name not in ("sweep", "crosscheck")):
             result[name] = run()
             if not a.json:
                 print(fmt(result[name]), flush=True)
     result["peak_rss_mb"] = round(bench.peak_rss_mb(), 1)
     print(json.dumps(result, indent=2) if a.json else f"peak memory: {result['peak_rss_mb']:.0f} MB")
     return 0
+
+
+def _crosscheck():
+    """app.quality.crosscheck, imported only when asked for."""
+    from app.quality import crosscheck  # lazy: it imports the optional Mitsuba renderer (sim.mitsuba)
+
+    return crosscheck
 
 
 COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "estimate": cmd_estimate, "plan": cmd_plan,

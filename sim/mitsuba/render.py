@@ -23,6 +23,9 @@ from sim.mitsuba.scene import build_scene, lamp_key
 from sim.render import Renderer, RenderSettings
 from sim.scenes import Scene
 
+# Where the pixel rays start, in object radii from the axis (see MitsubaRenderer.__init__).
+ORIGIN_MARGIN = 1.05
+
 
 @dataclass(frozen=True)
 class CaptureStats:
@@ -47,6 +50,10 @@ class MitsubaRenderer:
         self._params = mi.traverse(self.built.scene)
         self._pos_key, self._power_key = lamp_key()
         origins, dirs = camera_rays(rig)
+        # The same rays started on a cylinder just outside the object (RIG.md: nothing lies outside radius
+        # object_radius, so the first hit is unchanged): Mitsuba works in float32, and rounding a 1 m origin costs
+        # up to 5e-6 m of range at grazing hits on the duck's instanced ellipsoids (4x less from here; measured).
+        origins = origins + (rig.r_cam - ORIGIN_MARGIN * rig.object_radius) * dirs
         self._origins, self._dirs = origins, dirs
         self._lamps = lamp_positions(rig)
         si = self.built.scene.ray_intersect(self._rays(origins.reshape(-1, 3), dirs.reshape(-1, 3)))

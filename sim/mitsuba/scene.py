@@ -20,6 +20,7 @@ Material (evaluated through the scene's own material function, never re-derived)
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from types import ModuleType
 
@@ -208,3 +209,9 @@ def lamp_key(name: str = LAMP) -> tuple[str, str]:
     return f"{name}.position", f"{name}.intensity.value"
 
 
+
+
+def as_intersected(scene: Scene) -> Scene:
+    """The scene as Mitsuba intersects it, for refscan's tracer: the vase without its exact surface of revolution
+    (its faceted mesh, as Mitsuba sees it); every other built-in scene unchanged."""
+    return dataclasses.replace(scene, revolution=None) if scene.revolution is not None else scene
