@@ -20,12 +20,12 @@ from app.configs import rig_for
 from app.image_size import check_fits, check_side
 from app.methods.method_report import ImageError, MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
-from app.quality import bench, bench_acquire, sweep
+from app.quality import bench, bench_acquire, crosscheck, sweep
 from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
 from estimation.core.rig import MIN_COLS, MIN_ROWS
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
-from sim.mitsuba.runtime import MitsubaUnavailable
+from sim.mitsuba.runtime import MitsubaUnavailable, load_mitsuba
 from sim.scenes import SCENE_NAMES
 
 # --rows/--cols help of simulate and plan (app.cli.scan words its own for scan and sim-lab).
@@ -138,6 +138,8 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     lamps = parse_lamps(a.lamps, rig.n_lamps)
     held = parse_lamps(a.held_out, rig.n_lamps) if a.held_out.strip() else []
     opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed, renderer=a.renderer)
+    if opts.renderer == "mitsuba":
+        load_mitsuba()   # a missing extra is one line before anything is shown or written
     total = len(lamps) + len([p for p in held if p not in lamps])
     with ProgressBar(total, f"simulate {a.scene}") as bar:
         session = simulate_session(a.out, a.scene, lamps, rig, opts, held,
@@ -304,8 +306,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
          sweep.format_sweep),
-        ("crosscheck", a.crosscheck, lambda: _crosscheck().run_crosscheck(rig_for(None), repeat=a.repeat),
-         lambda r: _crosscheck().format_crosscheck(r)),
+        ("crosscheck", a.crosscheck, lambda: crosscheck.run_crosscheck(rig_for(None), repeat=a.repeat),
+         crosscheck.format_crosscheck),
     ]
     for name, asked, run, fmt in parts:
         if asked or (every and name not in ("sweep", "crosscheck")):
@@ -315,13 +317,6 @@ def cmd_bench(a: argparse.Namespace) -> int:
     result["peak_rss_mb"] = round(bench.peak_rss_mb(), 1)
     print(json.dumps(result, indent=2) if a.json else f"peak memory: {result['peak_rss_mb']:.0f} MB")
     return 0
-
-
-def _crosscheck():
-    """app.quality.crosscheck, imported only when asked for."""
-    from app.quality import crosscheck  # lazy: it imports the optional Mitsuba renderer (sim.mitsuba)
-
-    return crosscheck
 
 
 COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "estimate": cmd_estimate, "plan": cmd_plan,

@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from types import ModuleType
 
+from sim.mitsuba.runtime import load_mitsuba
+
 PLUGIN = "refscan_rig"
 # Cosines at or below this count as unlit / unseen (RIG.md: lit and seen only where L.N > 0 and V.N > 0); it keeps
 # the lobe's 1/cos(theta_v) finite in float32.
@@ -31,10 +33,7 @@ DIFFUSE, GLOSSY = 0, 1
 
 def register(mi: ModuleType | None = None) -> None:
     """Register `refscan_rig` with Mitsuba for its current variant (loads Mitsuba when mi is None)."""
-    if mi is None:
-        from sim.mitsuba.runtime import load_mitsuba  # lazy: sim.mitsuba.runtime imports nothing heavy itself
-
-        mi = load_mitsuba()
+    mi = load_mitsuba() if mi is None else mi
     cls = rig_bsdf_class(mi)
     mi.register_bsdf(PLUGIN, lambda props: cls(props))
 
