@@ -5,6 +5,10 @@ the sphere and the duck's ellipsoids exact in both) and the same rig, lamps and 
 - range: equal to `range_tol` metres where both hit, and the same pixels hit;
 - direct light only (bounces = 0, deterministic in both): relative difference per lit pixel, median below
   `direct_tol`, the worst pixel named;
+- pixels whose ray runs exactly through an edge between two flat-shaded faces at an angle (the vfold's and the
+  vgroove's corner edges, met by the columns at 135 and 225 degrees) may be shaded with either face, and are, by
+  either renderer (Mitsuba even differs between its direct and its GI kernel there); they are counted
+  (`edge_ties`: hit within range_tol of such an edge) and left out of the GI regions;
 - full GI: per image region, the difference of the region means of the indirect light (full GI minus the
   renderer's own direct image) in units of their combined standard error (refscan's from `ref_runs` independent
   renders, Mitsuba's from the spread of its spp samples per pixel; plus `direct_tol` times the region's direct
@@ -24,7 +28,7 @@ from estimation.core.rig import RigConfig
 from sim.mitsuba.render import MitsubaRenderer
 from sim.mitsuba.scene import as_intersected
 from sim.render import Renderer, RenderSettings
-from sim.scenes import SCENE_NAMES, get_scene
+from sim.scenes import SCENE_NAMES, Scene, get_scene
 
 
 @dataclass(frozen=True)
@@ -35,8 +39,8 @@ class CrosscheckSettings:
     lamps: tuple[int, ...] = (29,)  # the centre lamp of the default rig
     bounces: int = 3                # reflections after the first (GI)
     spp: int = 64                   # Mitsuba's paths per pixel (GI)
-    ref_runs: int = 8               # independent refscan GI renders (their spread is refscan's standard error)
-    ref_spp: int = 16               # paths per pixel of each refscan run
+    ref_runs: int = 16              # independent refscan GI renders (their spread is refscan's standard error)
+    ref_spp: int = 8                # paths per pixel of each refscan run
     blocks: int = 4                 # regions: the image cut into blocks x blocks tiles, object pixels only
     min_region_pixels: int = 8      # smaller regions are left out (their standard error is not estimable)
     range_tol: float = 1e-6         # metres
@@ -69,6 +73,36 @@ def direct_agreement(ref: np.ndarray, mi: np.ndarray) -> dict:
     return {"pixels": int(lit.sum()), "median_rel": float(np.median(rel[lit])) if lit.any() else 0.0,
             "max_rel": float(rel.max()), "worst_pixel": [int(worst[0]), int(worst[1])],
             "worst_values": {"refscan": ref[worst].tolist(), "mitsuba": mi[worst].tolist()}}
+
+
+# Faces meeting at more than this angle shade differently on either side of their edge (flat-shaded meshes).
+SHARP_EDGE_RAD = 1e-3
+# Points per batch of the point-to-edge distances (memory: batch x edges).
+EDGE_BATCH = 512
+
+
+def edge_ties(points: np.ndarray, scene: Scene, tol: float) -> np.ndarray:
+    """Pixels [R, C] whose first hit (points [R, C, 3], NaN on a miss) lies within tol of an edge between two
+    flat-shaded faces at an angle: the ray runs through the edge, and either face's shading is right."""
+    hit = np.isfinite(points).all(axis=-1)
+    out = np.zeros(hit.shape, bool)
+    if scene.smooth_normals or scene.sphere is not None or scene.ellipsoids:
+        return out
+    mesh = scene.mesh
+    edges = mesh.face_adjacency_edges[mesh.face_adjacency_angles > SHARP_EDGE_RAD]
+    if len(edges) == 0:
+        return out
+    a, b = mesh.vertices[edges[:, 0]], mesh.vertices[edges[:, 1]]
+    ab = b - a
+    p = points[hit]
+    near = np.zeros(len(p), bool)
+    for k in range(0, len(p), EDGE_BATCH):
+        q = p[k:k + EDGE_BATCH, None, :] - a[None]
+        t = np.clip(np.einsum("nek,ek->ne", q, ab) / np.einsum("ek,ek->e", ab, ab), 0.0, 1.0)
+        d = np.linalg.norm(q - t[..., None] * ab[None], axis=-1)
+        near[k:k + EDGE_BATCH] = d.min(axis=1) <= tol
+    out[hit] = near
+    return out
 
 
 def region_labels(hit: np.ndarray, blocks: int, min_pixels: int) -> np.ndarray:
@@ -115,6 +149,8 @@ def crosscheck_scene(name: str, rig: RigConfig, settings: CrosscheckSettings) ->
     ref = Renderer(as_intersected(scene), rig)
     out: dict = {"scene": name, "variant": mit.variant, "material": mit.built.material_kind}
     out["range"] = range_agreement(ref.range_image(), mit.range_image())
+    ties = edge_ties(mit.hit_points(), as_intersected(scene), s.range_tol)
+    out["edge_ties"] = [[int(i), int(j)] for i, j in np.argwhere(ties)]
     if as_intersected(scene) is not scene:
         analytic = range_agreement(Renderer(scene, rig).range_image(), mit.range_image())
         out["range_vs_exact_surface_m"] = analytic["max_m"]
@@ -126,7 +162,7 @@ def crosscheck_scene(name: str, rig: RigConfig, settings: CrosscheckSettings) ->
     runs = np.stack([ref.capture(s.lamps, RenderSettings(spp=s.ref_spp, bounces=s.bounces, seed=s.seed + 1 + k))
                      for k in range(s.ref_runs)]) - ref_direct
     stats = mit.capture_stats(s.lamps, RenderSettings(spp=s.spp, bounces=s.bounces, seed=s.seed))
-    labels = region_labels(np.isfinite(mit.range_image()), s.blocks, s.min_region_pixels)
+    labels = region_labels(np.isfinite(mit.range_image()) & ~ties, s.blocks, s.min_region_pixels)
     out["gi"] = gi_agreement(runs, stats.mean - mi_direct, stats.variance, labels, s.direct_tol * ref_direct)
     out["wall_s"] = round(time.perf_counter() - t0, 2)
     out["pass"] = {"range": out["range"]["max_m"] <= s.range_tol and out["range"]["hit_by_one_only"] == 0,
@@ -176,7 +212,7 @@ def format_crosscheck(result: dict) -> str:
     """The cross-check table and the speed lines."""
     s = result["settings"]
     head = (f"{'scene':<13} {'range max m':>11} {'one-only':>8} {'direct med':>10} {'direct max':>10} "
-            f"{'worst px':>9} {'GI max|z|':>9} {'regions':>7}  pass")
+            f"{'worst px':>9} {'ties':>4} {'GI max|z|':>9} {'regions':>7}  pass")
     lines = [f"cross-check refscan vs Mitsuba: {s['size']}x{s['size']}, lamps {s['lamps']}, GI {s['bounces']} "
              f"bounces, Mitsuba {s['spp']} spp, refscan {s['ref_runs']} x {s['ref_spp']} spp", head, "-" * len(head)]
     for r in result["scenes"]:
@@ -185,7 +221,7 @@ def format_crosscheck(result: dict) -> str:
         bad = [k for k, v in r["pass"].items() if not v]
         lines.append(f"{r['scene']:<13} {r['range']['max_m']:11.2e} {r['range']['hit_by_one_only']:8d} "
                      f"{r['direct']['median_rel']:10.2e} {r['direct']['max_rel']:10.2e} "
-                     f"{px:>9} {r['gi']['max_abs_z']:9.2f} "
+                     f"{px:>9} {len(r['edge_ties']):4d} {r['gi']['max_abs_z']:9.2f} "
                      f"{len(r['gi']['regions']):7d}  {ok}" + (f" (FAIL {', '.join(bad)})" if bad else ""))
     sp = result["speed"]
     lines.append(f"speed: {sp['scene']} lamp {sp['lamp']}, {sp['size']}, {sp['spp']} spp, {sp['bounces']} bounces, "

@@ -58,7 +58,10 @@ class MitsubaRenderer:
         self._lamps = lamp_positions(rig)
         si = self.built.scene.ray_intersect(self._rays(origins.reshape(-1, 3), dirs.reshape(-1, 3)))
         self._hit = np.asarray(si.is_valid(), bool)
-        self._points = np.asarray(si.p, np.float64).T.reshape(-1, 3) if self._hit.size else np.zeros((0, 3))
+        self._points = np.asarray(si.p, np.float64).T.reshape(-1, 3)
+        n = np.asarray(si.sh_frame.n, np.float64).T.reshape(-1, 3)
+        toward = np.einsum("ij,ij->i", n, -dirs.reshape(-1, 3)) < 0
+        self._normals = np.where(toward[:, None], -n, n)
         self.primary_rays = self._hit.size
 
     @property
@@ -100,6 +103,10 @@ class MitsubaRenderer:
         miss = ~self._hit.reshape(self.shape)
         return (np.where(miss[..., None], np.nan, rho_d), np.where(miss[..., None], np.nan, rho_s),
                 np.where(miss, np.nan, sigma))
+
+    def hit_normals(self) -> np.ndarray:
+        """Mitsuba's shading normal at every pixel's first hit, turned towards the camera [R, C, 3], NaN on a miss."""
+        return np.where(self._hit[:, None], self._normals, np.nan).reshape(*self.shape, 3)
 
     def capture(self, lamps: Sequence[int], settings: RenderSettings | None = None) -> np.ndarray:
         """Texture image [R, C, 3] of linear radiance with the given lamps lit (0 where the ray missed); settings
