@@ -134,7 +134,8 @@ def _bake_uv(scene: Scene, uv: np.ndarray, w: int, h: int) -> Material:
     """
     faces = np.asarray(scene.mesh.faces)
     c = uv[faces]
-    area = np.abs(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]))
+    e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     f = int(np.argmax(area))
     y, x = np.mgrid[0:h, 0:w]
     target = np.column_stack([x.ravel() / (w - 1), 1.0 - y.ravel() / (h - 1)])

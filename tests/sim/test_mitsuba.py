@@ -203,7 +203,7 @@ def crosscheck():
     from app.quality.crosscheck import CrosscheckSettings, crosscheck_scene
     from estimation.core.rig import RigConfig
 
-    settings = CrosscheckSettings(size=24, spp=32, ref_runs=8, ref_spp=8, blocks=3)
+    settings = CrosscheckSettings(size=24, spp=32, ref_runs=16, ref_spp=4, blocks=3)
     cache: dict = {}
 
     def get(name: str) -> dict:
@@ -238,6 +238,16 @@ def test_global_illumination_agrees_within_monte_carlo_noise(crosscheck, name):
     assert g["regions"] and g["max_abs_z"] < s.z_limit, g
 
 
+def test_a_ray_through_the_vfolds_corner_edge_is_a_tie_and_one_beside_it_is_not():
+    from app.quality.crosscheck import edge_ties
+    from sim.scenes import get_scene
+
+    scene = get_scene("vfold")
+    corner = np.array([-0.10, 0.10, 0.185])            # on the vertical edge of its back face and an end cap
+    points = np.array([[corner, corner + [0.0, -1e-4, 0.0]]])
+    assert edge_ties(points, scene, 1e-6).tolist() == [[True, False]]
+
+
 # ---------------------------------------------------------------- Mitsuba sessions through every command
 
 @needs_mitsuba
@@ -249,9 +259,11 @@ def test_a_mitsuba_session_is_read_by_info_plan_estimate_and_report(tmp_path, ca
     assert main(["info", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["captured"] == [17, 29, 30, 41] and info["truth"]
-    assert main(["plan", str(out), "--json"]) == 0
-    assert "coverage" in json.dumps(json.loads(capsys.readouterr().out))
+    assert 'renderer = "mitsuba"' in (out / "session.toml").read_text()
     assert main(["estimate", str(out), "--methods", "local", "--json"]) == 0
     assert "local" in json.loads(capsys.readouterr().out)
     assert main(["report", str(out)]) == 0
     assert (out / "report" / "report.md").is_file()
+    capsys.readouterr()
+    assert main(["plan", str(out), "--json"]) == 0          # last: it writes a new plan into the session
+    assert "coverage" in json.dumps(json.loads(capsys.readouterr().out))
