@@ -200,12 +200,14 @@ def bench_speed(rig: RigConfig, repeat: int = 3) -> dict:
 
 
 def run_crosscheck(rig: RigConfig, settings: CrosscheckSettings | None = None,
-                   scenes: tuple[str, ...] = SCENE_NAMES, repeat: int = 3) -> dict:
-    """The cross-check of every scene and the speed comparison."""
+                   scenes: tuple[str, ...] = SCENE_NAMES, repeat: int = 3, *, speed: bool = True) -> dict:
+    """The cross-check of every scene and (unless speed is False) the speed comparison."""
     settings = settings or CrosscheckSettings()
-    return {"settings": dataclasses.asdict(settings),
-            "scenes": [crosscheck_scene(name, rig, settings) for name in scenes],
-            "speed": bench_speed(rig, repeat=repeat)}
+    out = {"settings": dataclasses.asdict(settings),
+           "scenes": [crosscheck_scene(name, rig, settings) for name in scenes]}
+    if speed:
+        out["speed"] = bench_speed(rig, repeat=repeat)
+    return out
 
 
 def format_crosscheck(result: dict) -> str:
@@ -223,7 +225,9 @@ def format_crosscheck(result: dict) -> str:
                      f"{r['direct']['median_rel']:10.2e} {r['direct']['max_rel']:10.2e} "
                      f"{px:>9} {len(r['edge_ties']):4d} {r['gi']['max_abs_z']:9.2f} "
                      f"{len(r['gi']['regions']):7d}  {ok}" + (f" (FAIL {', '.join(bad)})" if bad else ""))
-    sp = result["speed"]
+    sp = result.get("speed")
+    if sp is None:
+        return "\n".join(lines)
     lines.append(f"speed: {sp['scene']} lamp {sp['lamp']}, {sp['size']}, {sp['spp']} spp, {sp['bounces']} bounces, "
                  f"median of {sp['repeat']} ({sp['variant']})")
     for name, t in sp["renderers"].items():

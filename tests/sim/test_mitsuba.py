@@ -238,6 +238,17 @@ def test_global_illumination_agrees_within_monte_carlo_noise(crosscheck, name):
     assert g["regions"] and g["max_abs_z"] < s.z_limit, g
 
 
+@needs_mitsuba
+def test_the_crosscheck_table_has_a_row_per_scene_with_its_verdict():
+    from app.quality.crosscheck import CrosscheckSettings, format_crosscheck, run_crosscheck
+    from estimation.core.rig import RigConfig
+
+    result = run_crosscheck(RigConfig(), CrosscheckSettings(size=8, spp=2, ref_runs=2, ref_spp=1, blocks=1),
+                            scenes=("sphere", "vfold"), speed=False)
+    rows = [line for line in format_crosscheck(result).splitlines() if line.startswith(("sphere", "vfold"))]
+    assert len(rows) == 2 and all(row.endswith("range/direct/gi") for row in rows), rows
+
+
 def test_a_ray_through_the_vfolds_corner_edge_is_a_tie_and_one_beside_it_is_not():
     from app.quality.crosscheck import edge_ties
     from sim.scenes import get_scene
