@@ -195,6 +195,35 @@ def test_lobe_albedo_at_normal_incidence_integrates_to_its_1d_integral(sigma):
     assert se < 2e-3 * want                                     # the comparison is a sharp one
 
 
+@needs_mitsuba
+def test_parameters_from_mesh_attributes_shade_a_lit_triangle_by_eq1():
+    import drjit as dr
+
+    from sim.mitsuba.bsdf import register
+
+    register(MI)
+    props = MI.Properties()
+    props["bsdf"] = MI.load_dict({"type": "refscan_rig", **{k: {"type": "mesh_attribute", "name": f"vertex_{k}"}
+                                                             for k in ("rho_d", "rho_s", "sigma")}})
+    mesh = MI.Mesh("m", 3, 1, props)
+    p = MI.traverse(mesh)
+    p["vertex_positions"] = dr.ravel(MI.Point3f([-1, 1, 0], [-1, -1, 1], [0, 0, 0]))
+    p["faces"] = dr.ravel(MI.Vector3u([0], [1], [2]))
+    p.update()
+    rho_d, rho_s, sigma = np.array([0.5, 0.2, 0.1]), np.array([0.3, 0.2, 0.1]), 0.2
+    mesh.add_attribute("vertex_rho_d", 3, np.tile(rho_d, 3).tolist())
+    mesh.add_attribute("vertex_rho_s", 3, np.tile(rho_s, 3).tolist())
+    mesh.add_attribute("vertex_sigma", 1, [sigma] * 3)
+    scene = MI.load_dict({"type": "scene", "m": mesh, "lamp": {"type": "point", "position": [0.0, 0.0, 2.0]}})
+    sampler = MI.load_dict({"type": "independent"})
+    sampler.seed(0, 2)
+    ray = MI.RayDifferential3f(MI.Ray3f(MI.Point3f([0, 0], [0, 0], [1, 1]), MI.Vector3f([0, 0], [0, 0], [-1, -1])))
+    got, _, _ = MI.load_dict({"type": "path", "max_depth": 2}).sample(scene, sampler, ray)
+    # head-on: L = V = N, theta_r = 0, D = 2
+    want = (rho_d / np.pi + rho_s) / 4.0
+    assert np.allclose(np.asarray(got).T, want, rtol=1e-5)
+
+
 # ---------------------------------------------------------------- the cross-check (bench --crosscheck, small)
 
 @pytest.fixture(scope="module")
