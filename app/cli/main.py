@@ -12,7 +12,7 @@ from pathlib import Path
 
 from app.acquisition import planning, scan
 from app.acquisition.devices import load_lab
-from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
+from app.acquisition.simulate import RENDERERS, SimOptions, parse_lamps, simulate_session
 from app.cli import export as export_cli
 from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
@@ -21,11 +21,12 @@ from app.configs import rig_for
 from app.image_size import check_fits, check_side
 from app.methods.method_report import ImageError, MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
-from app.quality import bench, bench_acquire, geometry_check, sweep
+from app.quality import bench, bench_acquire, crosscheck, geometry_check, sweep
 from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
 from estimation.core.rig import MIN_COLS, MIN_ROWS
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
+from sim.mitsuba.runtime import MitsubaUnavailable, load_mitsuba
 from sim.scenes import SCENE_NAMES
 
 # --rows/--cols help of simulate and plan (app.cli.scan words its own for scan and sim-lab).
@@ -59,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--held-out", default="", help="extra lamps captured but not used for estimation")
     p.add_argument("--out", required=True, help="new session directory")
     scan_cli.add_provenance_args(p)
+    p.add_argument("--renderer", choices=RENDERERS, default="refscan",
+                   help="refscan's own path tracer (default) or Mitsuba 3's path integrator (the optional extra: "
+                        'python -m pip install "refscan[mitsuba]"; docs/simulator.md)')
     _add_sim_args(p)
 
     p = sub.add_parser("info", help="print what a recorded session holds")
@@ -120,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "range-derived surface against the simulator's direct render, every scene (docs/simulator.md)")
     p.add_argument("--geometry-size", type=int, default=geometry_check.GEOMETRY_SIZE,
                    help=f"rows and columns of the --geometry scans (default {geometry_check.GEOMETRY_SIZE})")
+    p.add_argument("--crosscheck", action="store_true",
+                   help="refscan's renderer against Mitsuba 3's on every built-in scene (range, direct, GI) and their "
+                        "speed side by side (needs the extra refscan[mitsuba]; docs/simulator.md)")
 
     p = sub.add_parser("gui", help="the operator GUI (PySide6); --screenshot renders one view to a PNG")
     p.add_argument("session", nargs="?", help="a recorded session to open")
@@ -137,7 +144,9 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     rig = rig_for(a.rig, a.rows, a.cols)
     lamps = parse_lamps(a.lamps, rig.n_lamps)
     held = parse_lamps(a.held_out, rig.n_lamps) if a.held_out.strip() else []
-    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed)
+    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed, renderer=a.renderer)
+    if opts.renderer == "mitsuba":
+        load_mitsuba()   # a missing extra is one line before anything is shown or written
     total = len(lamps) + len([p for p in held if p not in lamps])
     with ProgressBar(total, f"simulate {a.scene}") as bar:
         session = simulate_session(a.out, a.scene, lamps, rig, opts, held,
@@ -301,7 +310,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
         if a.geometry_size < MIN_COLS:
             raise UsageError(f"--geometry-size {a.geometry_size} is invalid; expected an integer >= {MIN_COLS}")
         check_fits(rig_for(None).with_size(a.geometry_size, a.geometry_size))
-    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep or a.geometry)
+    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep or a.geometry or a.crosscheck)
     result: dict = {"machine": bench.machine()}
     parts = [
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
@@ -315,9 +324,11 @@ def cmd_bench(a: argparse.Namespace) -> int:
          geometry_check.format_geometry),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
          sweep.format_sweep),
+        ("crosscheck", a.crosscheck, lambda: crosscheck.run_crosscheck(rig_for(None), repeat=a.repeat),
+         crosscheck.format_crosscheck),
     ]
     for name, asked, run, fmt in parts:
-        if asked or (every and name != "sweep"):
+        if asked or (every and name not in ("sweep", "crosscheck")):
             result[name] = run()
             if not a.json:
                 print(fmt(result[name]), flush=True)
@@ -339,7 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("refscan: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, MitsubaUnavailable) as e:
         if os.environ.get("REFSCAN_DEBUG"):
             raise
         print(f"refscan: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
