@@ -80,12 +80,14 @@ def open_session(path: str | Path, *, require_range: bool = True) -> Session:
 def simulate(out: str | Path, scene: str, lamps: Sequence[int] | str = "all", *, rows: int | None = None,
              cols: int | None = None, rig: str | Path | None = None, spp: int = 16, bounces: int = 3,
              noise: str = "default", seed: int = 0, held_out: Sequence[int] = (), operator: str | None = None,
-             notes: str | None = None) -> Session:
-    """Render a built-in scene (SCENE_NAMES) into a new session at `out`, as `refscan simulate` does."""
+             notes: str | None = None, renderer: str = "refscan") -> Session:
+    """Render a built-in scene (SCENE_NAMES) into a new session at `out`, as `refscan simulate` does (renderer:
+    refscan's own path tracer, or "mitsuba" with the optional extra)."""
     shape = rig_for(rig, rows, cols)
     chosen = parse_lamps(lamps, shape.n_lamps) if isinstance(lamps, str) else [int(p) for p in lamps]
-    return simulate_session(out, scene, chosen, shape, SimOptions(spp=spp, bounces=bounces, noise=noise, seed=seed),
-                            [int(p) for p in held_out], operator=operator, notes=notes)
+    options = SimOptions(spp=spp, bounces=bounces, noise=noise, seed=seed, renderer=renderer)
+    return simulate_session(out, scene, chosen, shape, options, [int(p) for p in held_out], operator=operator,
+                            notes=notes)
 
 
 def plan(session: Session, *, config: PlannerConfig | None = None, record: bool = False) -> PlanOutcome:
