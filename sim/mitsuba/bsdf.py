@@ -6,9 +6,11 @@ In the local shading frame (z = normal), with wi towards the viewer (V) and wo t
     f cos(theta_d) = (rho_d / pi) cos(theta_d) + rho_s exp(-theta_r^2 / (2 sigma^2)) / cos(theta_v)
 
 theta_d = angle(N, wo), theta_v = angle(N, wi), theta_r = angle(N, H), H = normalize(wi + wo); zero unless both
-cosines are positive. Two-sided: a back-side hit is shaded with the normal flipped towards the viewer (as
-refscan's tracer does). Properties: `rho_d` (RGB texture), `rho_s` (RGB texture), `sigma` (float texture,
-radians). Sampling: a one-sample mixture, chosen with probability mean(rho_s)/(mean(rho_d)+mean(rho_s)), of the
+cosines are positive. Two-sided by default: a back-side hit is shaded with the normal flipped towards the viewer
+(as refscan's tracer does for the built-in scenes). Properties: `rho_d` (RGB texture), `rho_s` (RGB texture),
+`sigma` (float texture, radians), `two_sided` (boolean, default true; false: a back-side hit reflects nothing,
+as refscan's model of a scanned surface, which is seen from its front only, e.g. `refscan export`'s scenes).
+Sampling: a one-sample mixture, chosen with probability mean(rho_s)/(mean(rho_d)+mean(rho_s)), of the
 cosine-weighted hemisphere and a half vector whose angle from N is Rayleigh(sigma) (density
 exp(-theta^2/2sigma^2) theta/sigma^2 in theta, uniform azimuth), reflected about H; `pdf` is the mixture's density
 of wo, so the estimator stays unbiased for any mixture weight.
@@ -61,9 +63,10 @@ def rig_bsdf_class(mi: ModuleType) -> type:
             self.rho_d = props.get_texture("rho_d", 0.5)
             self.rho_s = props.get_texture("rho_s", 0.0)
             self.sigma = props.get_texture("sigma", 0.1)
-            both = mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
-            diffuse = mi.BSDFFlags.DiffuseReflection | both
-            glossy = mi.BSDFFlags.GlossyReflection | both
+            self.two_sided = bool(props.get("two_sided", True))
+            sides = mi.BSDFFlags.FrontSide | (mi.BSDFFlags.BackSide if self.two_sided else mi.BSDFFlags.Empty)
+            diffuse = mi.BSDFFlags.DiffuseReflection | sides
+            glossy = mi.BSDFFlags.GlossyReflection | sides
             self.m_components = [diffuse, glossy]
             self.m_flags = diffuse | glossy
 
@@ -72,6 +75,10 @@ def rig_bsdf_class(mi: ModuleType) -> type:
                     dr.maximum(self.sigma.eval_1(si, active), 1e-6))
 
         def _side(self, si):
+            """-1 on a back-side hit of a two-sided BSDF (the frame is flipped), else 1 (one-sided: wi.z < 0 stays
+            below the surface, and eq. 1 is zero there)."""
+            if not self.two_sided:
+                return mi.Float(1.0)
             return dr.select(mi.Frame3f.cos_theta(si.wi) < 0, -1.0, 1.0)
 
         def _mix(self, rd, rs):
@@ -135,6 +142,7 @@ def rig_bsdf_class(mi: ModuleType) -> type:
             return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
         def to_string(self) -> str:
-            return f"RigBSDF[rho_d={self.rho_d}, rho_s={self.rho_s}, sigma={self.sigma}]"
+            return (f"RigBSDF[rho_d={self.rho_d}, rho_s={self.rho_s}, sigma={self.sigma}, "
+                    f"two_sided={self.two_sided}]")
 
     return RigBSDF

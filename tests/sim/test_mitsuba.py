@@ -150,6 +150,27 @@ def test_eval_is_zero_below_the_horizon():
     assert np.all(got == 0)
 
 
+@needs_mitsuba
+def test_one_sided_reflects_nothing_from_the_back_and_eq1_from_the_front():
+    rng = np.random.default_rng(9)
+    wi, wo = _unit(rng, 200), _unit(rng, 200)
+    wi[:, 2], wo[:, 2] = np.abs(wi[:, 2]) + 0.02, np.abs(wo[:, 2]) + 0.02
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    one = MI.load_dict({**_bsdf_dict((0.7, 0.45, 0.3), (0.25,) * 3, 0.2), "two_sided": False})
+    two = _bsdf((0.7, 0.45, 0.3), (0.25,) * 3, 0.2)
+    back = np.array([1.0, 1.0, -1.0])
+
+    def ev(b, a, c):
+        return np.asarray(b.eval(MI.BSDFContext(), _interactions(a), MI.Vector3f(*c.T.astype(np.float32))))
+
+    assert np.array_equal(ev(one, wi, wo), ev(two, wi, wo)) and np.all(ev(two, wi, wo) > 0)
+    assert np.all(ev(one, wi * back, wo * back) == 0) and np.all(ev(two, wi * back, wo * back) > 0)
+    _, weight = one.sample(MI.BSDFContext(), _interactions(wi * back), MI.Float(rng.random(200).astype(np.float32)),
+                           MI.Point2f(*rng.random((2, 200)).astype(np.float32)))
+    assert np.all(np.asarray(weight) == 0)
+
+
 def _sample_weights(bsdf, wi, n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     u = rng.random((3, n)).astype(np.float32)

@@ -96,6 +96,9 @@ def scene_xml(rig: RigConfig, lamp: int, column: int, mesh: str, textures: str) 
     _sub(film, "integer", name="height", value=str(cam.height))
     _sub(film, "rfilter", type="box")
     bsdf = _sub(scene, "bsdf", type=BSDF_PLUGIN, id="rig_bsdf")
+    # One-sided: the scanned surface is seen from its front only, and where it covers a part twice (beyond the
+    # axis) a ray that misses its own sheet must not be shaded by the back of the other sheet.
+    _sub(bsdf, "boolean", name="two_sided", value="false")
     _bitmap(bsdf, "rho_d", f"{textures}/rho_d.exr")
     _bitmap(bsdf, "rho_s", f"{textures}/rho_s.exr")
     _bitmap(bsdf, "sigma", f"{textures}/sigma.exr")

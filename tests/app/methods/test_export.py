@@ -4,7 +4,6 @@ re-opened by an independent reader (trimesh; an XML parser, and Mitsuba where in
 from __future__ import annotations
 
 import json
-import os
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -205,6 +204,7 @@ def test_mitsuba_scene_parses_and_names_the_rig_bsdf_its_textures_mesh_and_lamp(
     root = ET.parse(folder / "scene.xml").getroot()
     bsdf = root.find("bsdf")
     assert bsdf.get("type") == "refscan_rig"
+    assert bsdf.find("boolean[@name='two_sided']").get("value") == "false"     # a scan is seen from its front
     textures = {t.get("name"): t.find("string[@name='filename']").get("value") for t in bsdf.findall("texture")}
     assert set(textures) == {"rho_d", "rho_s", "sigma"} and all((folder / f).is_file() for f in textures.values())
     assert (folder / root.find("shape/string[@name='filename']").get("value")).is_file()
@@ -232,57 +232,17 @@ def test_render_py_rays_are_the_rigs_pixel_centre_rays(exported):
     np.testing.assert_allclose(layout["lamp_positions"], lamp_positions(RIG)[layout["lamp"]], atol=1e-15)
 
 
-def stand_in_rig_bsdf(mi):
-    """Eq. 1 as a Mitsuba BSDF (eval exact, cosine sampling), for when sim/mitsuba/bsdf.py is not in this tree:
-    with a point lamp and direct light only, Mitsuba renders eq. 1 through eval alone."""
-    import drjit as dr
-
-    class Eq1(mi.BSDF):
-        def __init__(self, props):
-            mi.BSDF.__init__(self, props)
-            self.rho_d, self.rho_s, self.sigma = props["rho_d"], props["rho_s"], props["sigma"]
-            self.m_flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
-            self.m_components = [self.m_flags]
-
-        def eval(self, ctx, si, wo, active=True):
-            ci, co = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
-            theta_r = dr.acos(dr.clip(dr.normalize(si.wi + wo).z, -1.0, 1.0))
-            lobe = dr.exp(-0.5 * dr.square(theta_r / self.sigma.eval_1(si, active)))
-            f = self.rho_d.eval(si, active) * dr.inv_pi + self.rho_s.eval(si, active) * lobe / (ci * co)
-            return dr.select((ci > 0) & (co > 0) & active, f * co, 0.0)
-
-        def pdf(self, ctx, si, wo, active=True):
-            return mi.warp.square_to_cosine_hemisphere_pdf(wo)
-
-        def eval_pdf(self, ctx, si, wo, active=True):
-            return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
-
-        def sample(self, ctx, si, sample1, sample2, active=True):
-            bs = mi.BSDFSample3f()
-            bs.wo = mi.warp.square_to_cosine_hemisphere(sample2)
-            bs.pdf, bs.eta, bs.sampled_component = self.pdf(ctx, si, bs.wo, active), 1.0, 0
-            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.DiffuseReflection)
-            return bs, dr.select(bs.pdf > 0, self.eval(ctx, si, bs.wo, active) / bs.pdf, 0.0)
-
-        def to_string(self):
-            return "Eq1StandIn"
-
-    mi.register_bsdf("refscan_rig", lambda props: Eq1(props))
-
-
 @pytest.fixture(scope="module")
 def mitsuba():
-    """Mitsuba's llvm_ad_rgb variant with the RIG BSDF registered (refscan's plugin, or the stand-in)."""
-    mi = pytest.importorskip("mitsuba", reason="Mitsuba 3 is not installed (the refscan[mitsuba] extra)")
-    if not os.environ.get("DRJIT_LIBLLVM_PATH"):
-        pytest.skip("DRJIT_LIBLLVM_PATH is not set: Dr.Jit's CPU variant needs libLLVM 19 (docs/export.md)")
-    mi.set_variant("llvm_ad_rgb")
+    """Mitsuba's llvm_ad_rgb variant with refscan's RIG BSDF plugin (sim/mitsuba/bsdf.py) registered."""
+    from sim.mitsuba.bsdf import register
+    from sim.mitsuba.runtime import MitsubaUnavailable, load_mitsuba
+
     try:
-        from sim.mitsuba.bsdf import register
-    except ImportError:
-        stand_in_rig_bsdf(mi)
-    else:
-        register()
+        mi = load_mitsuba("llvm_ad_rgb")
+    except MitsubaUnavailable as e:
+        pytest.skip(f"Mitsuba extra not usable here: {e}")
+    register(mi)
     return mi
 
 
