@@ -618,6 +618,15 @@ def _loop_subdivided(vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndar
     return v, f, corner_uv
 
 
+def _split_at_uv_seams(vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, faces, uv) with one vertex per distinct (vertex, UV) pair of the corners, as an OBJ stores a
+    textured mesh: the same triangles at the same positions, and uv[faces] == corner_uv."""
+    key = np.column_stack([faces.reshape(-1, 1).astype(np.float64), corner_uv.reshape(-1, 2)])
+    pairs, corner = np.unique(key, axis=0, return_inverse=True)
+    return vertices[pairs[:, 0].astype(np.int64)], corner.reshape(faces.shape), pairs[:, 1:]
+
+
 def _spot_smooth_scene() -> Scene:
     """Spot Loop-subdivided twice and smooth-shaded: the smooth cow the mesh stands for, closer to its facets."""
     mesh, image = _load_spot(SPOT_DIR)
@@ -625,15 +634,17 @@ def _spot_smooth_scene() -> Scene:
     uv = np.asarray(mesh.visual.uv, dtype=np.float64)
     v, f, corner_uv = _loop_subdivided(np.asarray(mesh.vertices), np.asarray(mesh.faces),
                                        uv[np.asarray(mesh.faces)], SPOT_SMOOTH_LEVELS)
+    # Split at the texture's seams like spot's OBJ, so the mesh carries its UVs (as spot's does) for other renderers
+    v, f, uv = _split_at_uv_seams(v, f, corner_uv)
     return Scene(
         name="spot-smooth",
         description=f"spot Loop-subdivided {SPOT_SMOOTH_LEVELS} times ({len(f):,} triangles), smooth-shaded, the "
                     "same texture and gloss",
-        mesh=trimesh.Trimesh(v, f, process=False),
+        mesh=trimesh.Trimesh(v, f, process=False, visual=trimesh.visual.TextureVisuals(uv=uv, image=image)),
         sphere=None,
         smooth_normals=True,
         convex=False,
-        material=_texture_material(corner_uv, albedo, SPOT_RHO_S, SPOT_SIGMA),
+        material=_texture_material(uv[f], albedo, SPOT_RHO_S, SPOT_SIGMA),
     )
 
 

@@ -167,7 +167,8 @@ def crosscheck_scene(name: str, rig: RigConfig, settings: CrosscheckSettings) ->
     out["wall_s"] = round(time.perf_counter() - t0, 2)
     out["pass"] = {"range": out["range"]["max_m"] <= s.range_tol and out["range"]["hit_by_one_only"] == 0,
                    "direct": out["direct"]["median_rel"] < s.direct_tol,
-                   "gi": out["gi"]["max_abs_z"] < s.z_limit}
+                   # no tile left (every pixel an edge tie, or too few pixels) is no agreement shown
+                   "gi": bool(out["gi"]["regions"]) and out["gi"]["max_abs_z"] < s.z_limit}
     return out
 
 

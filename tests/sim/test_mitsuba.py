@@ -299,6 +299,16 @@ def test_the_crosscheck_table_has_a_row_per_scene_with_its_verdict():
     assert len(rows) == 2 and all(row.endswith("range/direct/gi") for row in rows), rows
 
 
+@needs_mitsuba
+def test_gi_without_a_tile_to_compare_is_no_pass():
+    from app.quality.crosscheck import CrosscheckSettings, crosscheck_scene
+    from estimation.core.rig import RigConfig
+
+    r = crosscheck_scene("sphere", RigConfig(), CrosscheckSettings(size=8, spp=2, ref_runs=2, ref_spp=1, blocks=1,
+                                                                   min_region_pixels=10**6))
+    assert r["gi"]["regions"] == [] and r["pass"] == {"range": True, "direct": True, "gi": False}
+
+
 def test_a_ray_through_the_vfolds_corner_edge_is_a_tie_and_one_beside_it_is_not():
     from app.quality.crosscheck import edge_ties
     from sim.scenes import get_scene
@@ -307,6 +317,68 @@ def test_a_ray_through_the_vfolds_corner_edge_is_a_tie_and_one_beside_it_is_not(
     corner = np.array([-0.10, 0.10, 0.185])            # on the vertical edge of its back face and an end cap
     points = np.array([[corner, corner + [0.0, -1e-4, 0.0]]])
     assert edge_ties(points, scene, 1e-6).tolist() == [[True, False]]
+
+
+@needs_mitsuba
+@pytest.mark.parametrize("name, kind", [("grooves", "cut"), ("vase", "cut"), ("spot-smooth", "uv"), ("spot", "uv")])
+def test_textured_and_banded_scenes_reach_mitsuba_as_uv_textures_or_cut_meshes(crosscheck, name, kind):
+    get, _ = crosscheck
+    assert get(name)["material"] == kind
+
+
+# ---------------------------------------------------------------- cutting a body of revolution at its material's edges
+
+def test_the_grooves_material_edges_are_its_sector_angles_and_band_heights():
+    from sim.mitsuba.scene import material_edges
+    from sim.scenes import GROOVE_BANDS_Z, GROOVE_PHASE, GROOVE_SECTORS, get_scene
+
+    phi, z = material_edges(get_scene("grooves"))
+    np.testing.assert_allclose(phi, GROOVE_PHASE + 2 * np.pi * np.arange(GROOVE_SECTORS) / GROOVE_SECTORS, atol=1e-12)
+    np.testing.assert_allclose(z, GROOVE_BANDS_Z, atol=1e-15)
+
+
+def test_cutting_along_a_plane_keeps_the_faces_planes_winding_area_and_closed_mesh():
+    import trimesh
+
+    from sim.mitsuba.scene import cut_by_plane
+
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    nv, nf, parent = v, f, np.arange(len(f))
+    planes = (((0.6, 0.0, 0.8), 0.1), ((0.0, 1.0, 0.0), 0.0), ((0.0, 0.0, 1.0), -0.37))
+    for normal, offset in planes:
+        nv, nf, parent = cut_by_plane(nv, nf, parent, np.asarray(normal), offset)
+    assert len(nf) > len(f)
+    tri = nv[nf]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    unit = mesh.face_normals[parent]
+    assert np.all(np.einsum("ij,ij->i", cross, unit) > 0)                             # wound as the parent
+    np.testing.assert_allclose(np.einsum("ijk,ik->ij", tri - v[f[parent]][:, :1], unit), 0.0, atol=1e-15)
+    np.testing.assert_allclose(np.bincount(parent, 0.5 * np.linalg.norm(cross, axis=1), len(f)), mesh.area_faces,
+                               rtol=1e-12)
+    edges = np.sort(np.vstack([nf[:, [0, 1]], nf[:, [1, 2]], nf[:, [2, 0]]]), axis=1)
+    assert set(np.unique(edges, axis=0, return_counts=True)[1]) == {2}                # closed: no T-junctions
+    off_plane = np.stack([np.abs(nv[len(v):] @ np.asarray(n) - d) for n, d in planes]).min(axis=0)
+    assert off_plane.max() < 1e-15                                                    # new vertices: on a plane
+
+
+@needs_mitsuba
+def test_a_revolution_material_that_is_not_sectors_by_bands_is_refused():
+    import dataclasses
+
+    from sim.mitsuba.scene import SceneNotSupported, build_scene
+    from sim.scenes import get_scene
+
+    scene = get_scene("grooves")
+
+    def helix(prim, bary, points):          # stripes along a helix: the colour edges are neither angles nor heights
+        p = np.asarray(points)
+        stripe = np.floor(8 * (np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi) + p[:, 2] / 0.05)).astype(int) % 2
+        n = len(p)
+        return np.where(stripe[:, None] == 1, 0.8, 0.2) * np.ones((n, 3)), np.full((n, 3), 0.1), np.full(n, 0.1)
+
+    with pytest.raises(SceneNotSupported, match="not constant on the pieces"):
+        build_scene(MI, dataclasses.replace(scene, material=helix))
 
 
 # ---------------------------------------------------------------- Mitsuba sessions through every command

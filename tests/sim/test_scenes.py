@@ -17,6 +17,7 @@ from sim.scenes import (
     SCENE_NAMES,
     Scene,
     UnknownSceneError,
+    _sample_bilinear,
     get_scene,
     srgb_to_linear,
 )
@@ -255,6 +256,19 @@ def test_spot_smooth_carries_spot_s_texture_onto_its_subdivided_faces():
     got = b.material(centre, third, b.mesh.triangles_center[centre])[0]
     np.testing.assert_allclose(got, want, atol=1e-12)
     assert np.median(np.linalg.norm(b.mesh.triangles_center[centre] - a.mesh.triangles_center, axis=1)) < 5e-4
+
+
+def test_spot_smooth_mesh_carries_the_uvs_its_material_looks_up_like_spot():
+    s = scene("spot-smooth")
+    rng = np.random.default_rng(4)
+    faces = rng.integers(0, len(s.mesh.faces), 2000)
+    bary = rng.dirichlet(np.ones(3), len(faces))[:, 1:]
+    uv = s.mesh.visual.uv[s.mesh.faces[faces]]
+    hit_uv = (1 - bary.sum(1))[:, None] * uv[:, 0] + bary[:, :1] * uv[:, 1] + bary[:, 1:] * uv[:, 2]
+    albedo = 0.9 * srgb_to_linear(np.asarray(s.mesh.visual.material.image, dtype=np.float64) / 255.0)
+    got = s.material(faces, bary, s.mesh.triangles_center[faces])[0]
+    np.testing.assert_allclose(got, _sample_bilinear(albedo, hit_uv), rtol=0, atol=1e-12)
+    assert len(s.mesh.visual.uv) == len(s.mesh.vertices)
 
 
 @pytest.mark.parametrize("name,lo,hi", [("spot", 3.0, 4.0), ("spot-smooth", 0.5, 1.0)])
