@@ -371,14 +371,14 @@ def test_a_revolution_material_that_is_not_sectors_by_bands_is_refused():
 
     scene = get_scene("grooves")
 
-    def helix(prim, bary, points):          # stripes along a helix: the colour edges are neither angles nor heights
+    def tilted(prim, bary, points):         # one colour edge in the plane x + z = 0.15: neither an angle nor a height
         p = np.asarray(points)
-        stripe = np.floor(8 * (np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi) + p[:, 2] / 0.05)).astype(int) % 2
         n = len(p)
-        return np.where(stripe[:, None] == 1, 0.8, 0.2) * np.ones((n, 3)), np.full((n, 3), 0.1), np.full(n, 0.1)
+        side = p[:, 0] + p[:, 2] > 0.15
+        return np.where(side[:, None], 0.8, 0.2) * np.ones((n, 3)), np.full((n, 3), 0.1), np.full(n, 0.1)
 
     with pytest.raises(SceneNotSupported, match="not constant on the pieces"):
-        build_scene(MI, dataclasses.replace(scene, material=helix))
+        build_scene(MI, dataclasses.replace(scene, material=tilted))
 
 
 # ---------------------------------------------------------------- Mitsuba sessions through every command
