@@ -21,7 +21,7 @@ from PySide6.QtWidgets import (
 
 from app.acquisition.turntable import scene_names
 from app.gui.lab_link import DeviceRow
-from app.gui.recent import LABS, recent
+from app.gui.recent import LABS, RecentBox, recent
 
 
 class DevicesPanel(QGroupBox):
@@ -39,10 +39,9 @@ class DevicesPanel(QGroupBox):
         browse = QPushButton("…")
         browse.setMaximumWidth(28)
         browse.clicked.connect(self._browse)
-        self.recent_labs = QComboBox()
-        self.recent_labs.setToolTip("lab files connected to before (remembered between runs)")
-        self.recent_labs.textActivated.connect(self._pick_recent)
-        self.show_recent(recent(LABS))
+        self.recent_labs = RecentBox("recent ...", "no recent labs",
+                                     "lab files connected to before (remembered between runs)", recent(LABS))
+        self.recent_labs.picked.connect(self.lab_edit.setText)
         self.scene_combo = QComboBox()
         self.scene_combo.addItems(list(scene_names()))
         self.scene_combo.setCurrentText("duck")
@@ -71,15 +70,8 @@ class DevicesPanel(QGroupBox):
         self.set_connected(False)
 
     def show_recent(self, paths: list[str]) -> None:
-        """The remembered lab files, newest first, under a placeholder line."""
-        self.recent_labs.clear()
-        self.recent_labs.addItem("recent ..." if paths else "no recent labs")
-        self.recent_labs.addItems(paths)
-
-    def _pick_recent(self, path: str) -> None:
-        """Put a remembered lab file in the field (the placeholder line does nothing)."""
-        if self.recent_labs.currentIndex() > 0:
-            self.lab_edit.setText(path)
+        """The remembered lab files, newest first."""
+        self.recent_labs.show_paths(paths)
 
     def _layout(self, browse: QPushButton) -> None:
         """Arrange the widgets."""

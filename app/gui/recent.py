@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from PySide6.QtCore import QSettings
+from PySide6.QtCore import QSettings, Signal
+from PySide6.QtWidgets import QComboBox, QWidget
 
 ORGANIZATION, APPLICATION = "refscan", "gui"
 SESSIONS, LABS = "recent/sessions", "recent/labs"
@@ -28,3 +29,28 @@ def remember(key: str, path: str) -> list[str]:
     store.setValue(key, items)
     store.sync()
     return items
+
+
+class RecentBox(QComboBox):
+    """A drop-down of remembered paths under a placeholder line; choosing one emits `picked(path)`."""
+
+    picked = Signal(str)
+
+    def __init__(self, placeholder: str, empty: str, tooltip: str, paths: list[str],
+                 parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self._placeholder, self._empty = placeholder, empty
+        self.setToolTip(tooltip)
+        self.textActivated.connect(self._activated)
+        self.show_paths(paths)
+
+    def show_paths(self, paths: list[str]) -> None:
+        """The remembered paths, newest first, under the placeholder line."""
+        self.clear()
+        self.addItem(self._placeholder if paths else self._empty)
+        self.addItems(paths)
+
+    def _activated(self, path: str) -> None:
+        """A path was chosen (the placeholder line does nothing)."""
+        if self.currentIndex() > 0:
+            self.picked.emit(path)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
-    QComboBox,
     QFileDialog,
     QFormLayout,
     QGroupBox,
@@ -20,7 +19,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.gui.recent import SESSIONS, recent
+from app.gui.recent import SESSIONS, RecentBox, recent
 from app.gui.steps import Step, next_step
 
 
@@ -64,10 +63,10 @@ class SessionPanel(QGroupBox):
         self.open_edit.setPlaceholderText("recorded session folder")
         self.open_button = QPushButton("Open")
         self.open_button.clicked.connect(lambda: self.open_requested.emit(self.open_edit.text().strip()))
-        self.recent_combo = QComboBox()
-        self.recent_combo.setToolTip("sessions opened before (remembered between runs); choose one to open it")
-        self.recent_combo.textActivated.connect(self._open_recent)
-        self.show_recent(recent(SESSIONS))
+        self.recent_combo = RecentBox("recent sessions ...", "no recent sessions",
+                                      "sessions opened before (remembered between runs); choose one to open it",
+                                      recent(SESSIONS))
+        self.recent_combo.picked.connect(self._open_recent)
         self.path_label = QLabel("no session")
         self.path_label.setWordWrap(True)
         self.checklist = QListWidget()
@@ -122,16 +121,13 @@ class SessionPanel(QGroupBox):
             self.open_requested.emit(path)
 
     def show_recent(self, paths: list[str]) -> None:
-        """The remembered sessions, newest first, under a placeholder line."""
-        self.recent_combo.clear()
-        self.recent_combo.addItem("recent sessions ..." if paths else "no recent sessions")
-        self.recent_combo.addItems(paths)
+        """The remembered sessions, newest first."""
+        self.recent_combo.show_paths(paths)
 
     def _open_recent(self, path: str) -> None:
-        """Open a remembered session (the placeholder line does nothing)."""
-        if self.recent_combo.currentIndex() > 0:
-            self.open_edit.setText(path)
-            self.open_requested.emit(path)
+        """Open a remembered session."""
+        self.open_edit.setText(path)
+        self.open_requested.emit(path)
 
     def _new(self) -> None:
         """Ask for a new session with the form's values."""

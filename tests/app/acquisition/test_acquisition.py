@@ -222,6 +222,7 @@ def test_injected_fault_is_an_error_naming_device_and_step_with_lamps_off(
     assert err.value.device.startswith(device) and err.value.step.startswith("capture lamp 5 (1 of ")
     assert str(err.value).startswith(f"{device} (")
     assert lamps_on_the_wire(bench.lab) == [] and bench.session.captured_lamps() == []
+    assert err.value.lamps is not None and err.value.lamps.all_off      # the read-back it carries is the wire's
     assert bench.events()[-1] == "acquisition_failed"
 
 
@@ -431,17 +432,6 @@ def test_finished_run_reads_every_lamp_back_off_into_the_result_and_the_log(benc
     result = bench.acquire()
     assert result.lamps is not None and result.lamps.all_off and lamps_on_the_wire(bench.lab) == []
     assert bench.session.read_log()[-1]["lamps_read_back"] == {"known": True, "on": [], "error": ""}
-
-
-@pytest.mark.parametrize(("inject", "device"), FAILED.values(), ids=FAILED.keys())
-def test_failed_run_carries_a_read_back_that_matches_the_wire(
-        make_bench: Callable[..., Bench], inject: Callable[[SimLab], None], device: str) -> None:
-    bench = make_bench()
-    bench.lab.digitizer.faults.file_delay = 3.0
-    inject(bench.lab)
-    with pytest.raises(AcquisitionError) as err:
-        bench.acquire()
-    assert err.value.lamps is not None and err.value.lamps.all_off and lamps_on_the_wire(bench.lab) == []
 
 
 @pytest.mark.parametrize("name", LASTING)

@@ -9,10 +9,11 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
-from labkit import CONFIGS, quick_lab_toml, with_line
+from labkit import CONFIGS, quick_lab_toml, sim_lab_process, with_line
 
 from app.cli.main import main
 from app.session.store import Session
@@ -204,28 +205,13 @@ def test_real_lab_without_its_hardware_fails_naming_the_port_and_records_nothing
 
 
 def test_sim_lab_serves_a_scan_from_another_process_until_ctrl_c(lab_toml: Path, tmp_path: Path) -> None:
-    proc = subprocess.Popen(refscan("sim-lab", "--config", lab_toml, "--scene", "sphere", "--rows", 32, "--cols", 32),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    try:
-        lines = []
-        while not lines or not lines[-1].startswith("running"):
-            line = proc.stdout.readline()
-            assert line, proc.stderr.read()
-            lines.append(line.strip())
-        found = dict(line.split(": ", 1) for line in lines if ": " in line)
-        tty, (host, port) = found["digitizer serial port"], found["relay board modbus tcp"].rsplit(":", 1)
-        assert tty.startswith("/dev/") and host == "127.0.0.1"
-        text = lab_toml.read_text().replace('port = ""', f'port = "{tty}"', 1).replace("port = 0", f"port = {port}", 1)
-        lab = tmp_path / "lab-running.toml"
-        lab.write_text(text)
-        run_to_end("scan", "--lab", lab, "--out", tmp_path / "s", "--rows", 32, "--cols", 32)
+    with sim_lab_process(lab_toml, tmp_path, "--scene", "sphere", "--rows", 32, "--cols", 32) as lab:
+        assert lab.address[0] == "127.0.0.1"
+        assert tomllib.loads(lab.lab_toml.read_text())["digitizer"]["port"].startswith("/dev/")
+        run_to_end("scan", "--lab", lab.lab_toml, "--out", tmp_path / "s", "--rows", 32, "--cols", 32)
         session = Session.open(tmp_path / "s", verify=True)
         assert session.plan and session.pending_lamps() == []
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=10) == 0
-    finally:
-        proc.kill()
-        proc.wait()
+    assert lab.proc.returncode == 0                      # Ctrl-C ends the simulated lab cleanly
 
 
 @pytest.mark.parametrize("bad,named", [
