@@ -17,6 +17,7 @@ from app.methods.pipeline import (
 )
 from app.quality.cluster_access import cluster_access
 from app.quality.cluster_config import ClusterConfig, load_cluster_config
+from app.quality.mitsuba_rerender import RerenderSettings
 from app.quality.reestimate import format_summary, run_dask, run_pool, session_paths
 from app.quality.report import format_outcome, write_report
 from app.quality.stress import cases, run_stress
@@ -30,6 +31,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="report directory (default SESSION/report); never the session's own data")
     p.add_argument("--config", help="estimation TOML used by the methods' forward models (default "
                                     "configs/estimation.toml)")
+    p.add_argument("--mitsuba", action="store_true", help="also re-render the held-out lamps with Mitsuba 3 (an "
+                                                          "independent forward model; needs refscan[mitsuba])")
+    p.add_argument("--mitsuba-spp", type=int, default=RerenderSettings.spp,
+                   help=f"paths per pixel of the Mitsuba re-render (default {RerenderSettings.spp})")
 
     p = sub.add_parser("stress", help="run the stiff and extreme cases on small generated sessions")
     p.add_argument("--json", action="store_true", help="one JSON document")
@@ -56,7 +61,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def cmd_report(a: argparse.Namespace) -> int:
     """refscan report."""
-    outcome = write_report(a.session, a.out, load_estimation_config(a.config), events=event_lines("report"))
+    mitsuba = RerenderSettings(spp=a.mitsuba_spp) if a.mitsuba else None
+    outcome = write_report(a.session, a.out, load_estimation_config(a.config), events=event_lines("report"),
+                           mitsuba=mitsuba)
     print(format_outcome(outcome))
     return 0
 

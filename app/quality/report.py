@@ -31,6 +31,7 @@ from app.quality.figures import (
     save_figure,
     wall_figure,
 )
+from app.quality.mitsuba_rerender import RerenderSettings, mitsuba_heldout, require_mitsuba
 from app.session import atomic
 from app.session.store import CAPTURES_DIR, MANIFEST, REPORT, RESULTS_DIR, Session
 from estimation.core.metrics import heldout_errors
@@ -46,6 +47,8 @@ REPORT_DIR = "report"
 RELIGHT_VIEW_DEG = 0.0                                   # the front view looks at the object from +x
 RELIGHT_AZIMUTHS_DEG = (-90, -45, 0, 45, 90)              # lights at lamp radius, relative to the view
 RELIGHT_SIZE = 128
+# The Mitsuba held-out table's row of truth.exr's parameters (simulated sessions): what the mesh alone costs.
+TRUTH_ROW = "truth.exr"
 
 
 @dataclass(frozen=True)
@@ -232,7 +235,7 @@ def find_key(data: object, key: str, path: str = "") -> list[tuple[str, object]]
 
 
 def markdown(session: Session, results: list[MethodResult], held: dict[str, dict], figs: dict[str, str],
-             notes: dict[str, str]) -> str:
+             notes: dict[str, str], mitsuba: dict[str, dict] | None = None) -> str:
     """The report text."""
     rig = session.rig
     lamps = results[0].report.lamps if results else ()
@@ -293,6 +296,20 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
                  ", ".join(f"{s:.3f}" for s in (h["scale"] or []))] for m, h in held.items()]
         out += [_table(["method", "lamps", "prediction", "mean abs", "relative RMSE", "PSNR dB", "SI-PSNR dB",
                         "optimal scale R, G, B"], rows), ""]
+    if mitsuba:
+        out += ["## Held-out lamps re-rendered by Mitsuba (independent forward model)", "",
+                "Each method's parameters on the range-derived mesh (as `refscan export` builds it), rendered by "
+                "Mitsuba 3's `path` integrator with all interreflections (max_depth = the capture's bounces + 2) "
+                "and refscan's RIG BSDF, along the rig's pixel-centre rays with the lamp at its position for each "
+                "column; no estimator shares this forward model. Metrics as in the table above, over the usable "
+                "pixels whose ray hit the mesh in Mitsuba (missed: usable pixels left out because the ray missed "
+                "the mesh, at its boundary). Row truth.exr (simulated sessions): the true parameters on the same mesh, "
+                "rendered the same way: the error the range-derived mesh and the Monte Carlo noise alone cost.", ""]
+        rows = [[m, ", ".join(map(str, h["lamps"])), h["renderer"], str(h["missed"]), _fmt(h["mean_abs"], 5),
+                 _fmt(h["relative_rmse"], pct=True), _fmt(h["psnr"], 2), _fmt(h["si_psnr"], 2)]
+                for m, h in mitsuba.items()]
+        out += [_table(["method", "lamps", "renderer", "missed", "mean abs", "relative RMSE", "PSNR dB",
+                        "SI-PSNR dB"], rows), ""]
     out += ["## Wall time per stage (s)", ""]
     stages: list[str] = []
     for r in results:
@@ -323,13 +340,19 @@ def expected_figures(session: Session, results: list[MethodResult]) -> int:
 
 
 def write_report(session_path: str | Path, out: str | Path | None = None,
-                 cfg: EstimationConfig | None = None, *, events: EstimationSink | None = None) -> ReportOutcome:
+                 cfg: EstimationConfig | None = None, *, events: EstimationSink | None = None,
+                 mitsuba: RerenderSettings | None = None) -> ReportOutcome:
     """Write report.md, summary.json and the figures for a session's recorded results.
+
+    mitsuba: also re-render the held-out lamps with Mitsuba (app/quality/mitsuba_rerender.py; MitsubaUnavailable,
+    before anything is written, where the extra is not installed).
 
     events receives the report's stages as EstimationEvents (stage REPORT, the last one DONE): reading the
     results at 0, the held-out predictions at 5%, each figure written at 10% + 85% of the figures done, the
     summary and report.md at 95%.
     """
+    if mitsuba is not None:
+        require_mitsuba(mitsuba)
     em = emitter(events)
     em.emit(Stage.REPORT, "reading the results")
     session = Session.open(session_path)
@@ -340,6 +363,13 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
     truth = session.read_truth()
     em.emit(Stage.REPORT, "held-out lamps", at=0.05)
     held = heldout(session, results, cfg)
+    held_mitsuba = None
+    if mitsuba is not None:
+        em.emit(Stage.REPORT, "held-out lamps re-rendered by Mitsuba", at=0.07)
+        sets = {r.name: r.params for r in results}
+        if truth is not None and results:      # the floor: the true parameters on the same range-derived mesh
+            sets[TRUTH_ROW] = {"rho_d": truth[0], "rho_s": truth[1], "sigma": truth[2]}
+        held_mitsuba = mitsuba_heldout(session, sets, mitsuba)
     figs: dict[str, str] = {}
     notes: dict[str, str] = {}
     written: list[Path] = []
@@ -410,11 +440,12 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
                "table3_photon_rendered": next((r.report.extra["table3"]["methods"] for r in results
                                                if r.name == "photon" and r.report.extra.get("table3")), None),
                "wall_s": {r.name: r.report.wall_s for r in results},
+               **({} if held_mitsuba is None else {"held_out_mitsuba": held_mitsuba}),
                "skipped": {r.name: [e.to_json() for e in r.report.skipped] for r in results}}
     em.emit(Stage.REPORT, "summary.json and report.md", at=0.95)
     atomic.write_text(folder / "summary.json", json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")
     md = folder / "report.md"
-    atomic.write_text(md, markdown(session, results, held, figs, notes))
+    atomic.write_text(md, markdown(session, results, held, figs, notes, held_mitsuba))
     em.done(f"wrote {md}")
     return ReportOutcome(md, tuple(written), summary)
 
@@ -439,4 +470,7 @@ def format_outcome(outcome: ReportOutcome) -> str:
     for m, h in s["held_out"].items():
         lines.append(f"  held-out lamps {h['lamps']}: {m} relative RMSE {_fmt(h['relative_rmse'], pct=True)}, "
                      f"PSNR {_fmt(h['psnr'], 2)} dB, SI-PSNR {_fmt(h['si_psnr'], 2)} dB")
+    for m, h in s.get("held_out_mitsuba", {}).items():
+        lines.append(f"  held-out lamps {h['lamps']} re-rendered by Mitsuba: {m} relative RMSE "
+                     f"{_fmt(h['relative_rmse'], pct=True)}, PSNR {_fmt(h['psnr'], 2)} dB")
     return "\n".join(lines)

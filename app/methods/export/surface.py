@@ -67,6 +67,12 @@ def export_surface(session: Session, method: str) -> ExportSurface:
     the seam's copies are added (split_seam).
     """
     results = session.read_results(method)
+    return surface_from_maps(session, {**results.params, "flags": results.flags})
+
+
+def surface_from_maps(session: Session, maps: dict[str, np.ndarray]) -> ExportSurface:
+    """The session's grid mesh with the given parameter maps (rho_d, rho_s [R, C, 3], sigma [R, C], flags [R, C])
+    at its vertices, as export_surface builds it (e.g. truth.exr's maps with flags 0)."""
     mesh = range_to_mesh(session.read_range(), session.rig)
     used = np.zeros(len(mesh.vertices), bool)
     used[mesh.faces.reshape(-1)] = True
@@ -76,8 +82,8 @@ def export_surface(session: Session, method: str) -> ExportSurface:
     grid_pixels = mesh.vertex_pixel[used]
     faces, source = split_seam(faces, grid_pixels, session.rig.n_cols)
     pixels = grid_pixels[source]
-    maps = {"rho_d": results.params["rho_d"].astype(np.float32), "rho_s": results.params["rho_s"].astype(np.float32),
-            "sigma": results.params["sigma"].astype(np.float32), "flags": results.flags.astype(np.uint32)}
+    maps = {"rho_d": maps["rho_d"].astype(np.float32), "rho_s": maps["rho_s"].astype(np.float32),
+            "sigma": maps["sigma"].astype(np.float32), "flags": maps["flags"].astype(np.uint32)}
     shape = maps["sigma"].shape
     uv = pixel_uv(pixels, shape)
     uv[len(grid_pixels):, 0] += 1.0          # the seam's copies of column 0

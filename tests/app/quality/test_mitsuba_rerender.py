@@ -1,0 +1,115 @@
+"""`refscan report --mitsuba`: held-out lamps re-rendered by Mitsuba 3 from the estimates on the range-derived mesh
+(app/quality/mitsuba_rerender.py). Small sessions, one held-out lamp, few paths; the tests that need Mitsuba are
+skipped, saying why, where the extra is not installed; the missing-extra error is tested everywhere."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+
+from app.acquisition.simulate import SimOptions, simulate_session
+from app.cli.main import main
+from app.methods.forward import prepared_for, usable_values
+from app.methods.pipeline import estimate_session, load_estimation_config
+from app.methods.prepared import at_points
+from app.quality.mitsuba_rerender import RerenderSettings, render_lamps, require_mitsuba
+from estimation.core.rerender import render_direct
+from estimation.core.rig import RigConfig
+from sim.mitsuba import runtime
+from sim.mitsuba.runtime import MitsubaUnavailable
+
+HELD_OUT = 28
+
+
+def _mitsuba():
+    try:
+        return require_mitsuba(RerenderSettings()), ""
+    except MitsubaUnavailable as e:
+        return None, str(e)
+
+
+MI, WHY = _mitsuba()
+needs_mitsuba = pytest.mark.skipif(MI is None, reason=f"Mitsuba extra not usable here: {WHY}")
+
+
+@pytest.fixture(scope="module")
+def duck(tmp_path_factory):
+    """A 32x32 duck (1 bounce, 4 spp, no sensor noise), lamp 28 held out, estimated with method I."""
+    s = simulate_session(tmp_path_factory.mktemp("mrerender") / "duck", "duck", [5, 17, 29, 41, 53, 18, 30],
+                         RigConfig(n_rows=32, n_cols=32), SimOptions(spp=4, bounces=1, noise="none", seed=2),
+                         held_out=[HELD_OUT])
+    estimate_session(s, ["local"], load_estimation_config(), savings=False)
+    return s
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    """A 32x32 sphere (convex: no interreflection, so its capture is exact at any spp), lamp 28 captured."""
+    return simulate_session(tmp_path_factory.mktemp("mrerender") / "sphere", "sphere", [HELD_OUT],
+                            RigConfig(n_rows=32, n_cols=32), SimOptions(spp=4, bounces=1, noise="none", seed=2))
+
+
+@needs_mitsuba
+def test_report_mitsuba_writes_the_table_with_a_finite_score_for_method_i(duck, tmp_path, capsys):
+    out = tmp_path / "report"
+    assert main(["report", str(duck.path), "--mitsuba", "--mitsuba-spp", "4", "--out", str(out)]) == 0
+    md = (out / "report.md").read_text()
+    assert "## Held-out lamps re-rendered by Mitsuba (independent forward model)" in md
+    held = json.loads((out / "summary.json").read_text())["held_out_mitsuba"]
+    assert set(held) == {"local", "truth.exr"}
+    for row in held.values():
+        assert row["lamps"] == [HELD_OUT] and row["max_depth"] == [3]     # the capture's 1 bounce + 2
+        assert row["n"] > 0 and math.isfinite(row["relative_rmse"]) and math.isfinite(row["psnr"])
+    assert "re-rendered by Mitsuba: local relative RMSE" in capsys.readouterr().out
+
+
+@needs_mitsuba
+def test_truth_rerendered_by_mitsuba_matches_the_simulated_capture(sphere):
+    rd, rs, sg = sphere.read_truth()
+    stats = render_lamps(MI, sphere, {"rho_d": rd, "rho_s": rs, "sigma": sg}, [HELD_OUT], RerenderSettings(spp=4))
+    prep = prepared_for(sphere, [HELD_OUT])
+    captured, usable = usable_values(prep)
+    px = prep.obs.pixels
+    ok = usable[0] & stats.hit.reshape(-1)[px] & (captured[0].sum(-1) > 0)
+    c, m = captured[0][ok], stats.mean[0].reshape(-1, 3)[px][ok]
+    rel = np.abs(m - c).sum(-1) / c.sum(-1)
+    # Measured at 32x32 (docs/report.md): median 0.15 %, relative RMSE 0.90 %; what is left is the range mesh's
+    # normals against the sphere's own, largest at the terminator. No Monte Carlo noise: nothing is seen twice.
+    assert ok.sum() > 0.9 * usable[0].sum()
+    assert np.median(rel) < 0.003
+    assert np.sqrt(np.sum((m - c) ** 2) / np.sum(c**2)) < 0.012
+    assert float(stats.variance.max()) == 0.0
+
+
+@needs_mitsuba
+def test_a_camera_ray_first_meeting_a_back_face_is_a_miss_so_no_lit_pixel_is_black(duck):
+    rd, rs, sg = duck.read_truth()
+    maps = {"rho_d": rd, "rho_s": rs, "sigma": sg}
+    stats = render_lamps(MI, duck, maps, [HELD_OUT], RerenderSettings(spp=1, bounces=0))
+    prep = prepared_for(duck, [HELD_OUT])
+    px = prep.obs.pixels
+    lit = render_direct(prep.obs, *at_points(prep, maps))[0].sum(-1) > 0
+    seen = stats.hit.reshape(-1)[px] & lit
+    assert seen.sum() > 0.7 * lit.sum()
+    assert (stats.mean[0].reshape(-1, 3)[px][seen].sum(-1) > 0).all()    # 50 of them were black before
+
+
+@pytest.fixture
+def no_mitsuba(monkeypatch):
+    """Pretend the mitsuba package is not installed."""
+    real = importlib.util.find_spec
+    monkeypatch.setattr(runtime.importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("mitsuba", "drjit") else real(name, *a))
+
+
+def test_report_mitsuba_without_the_extra_is_one_line_exit_2_and_writes_nothing(sphere, no_mitsuba, tmp_path,
+                                                                                capsys):
+    out = tmp_path / "report"
+    assert main(["report", str(sphere.path), "--mitsuba", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and 'pip install "refscan[mitsuba]"' in err
+    assert not out.exists()
