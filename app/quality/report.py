@@ -296,19 +296,24 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
                  ", ".join(f"{s:.3f}" for s in (h["scale"] or []))] for m, h in held.items()]
         out += [_table(["method", "lamps", "prediction", "mean abs", "relative RMSE", "PSNR dB", "SI-PSNR dB",
                         "optimal scale R, G, B"], rows), ""]
+    if mitsuba is not None and not mitsuba:
+        out += ["## Held-out lamps re-rendered by Mitsuba (independent forward model)", "",
+                "Nothing to re-render: the session has no held-out captures (`refscan simulate --held-out`).", ""]
     if mitsuba:
         out += ["## Held-out lamps re-rendered by Mitsuba (independent forward model)", "",
                 "Each method's parameters on the range-derived mesh (as `refscan export` builds it), rendered by "
                 "Mitsuba 3's `path` integrator with all interreflections (max_depth = the capture's bounces + 2) "
                 "and refscan's RIG BSDF, along the rig's pixel-centre rays with the lamp at its position for each "
                 "column; no estimator shares this forward model. Metrics as in the table above, over the usable "
-                "pixels whose ray hit the mesh in Mitsuba (missed: usable pixels left out because the ray missed "
-                "the mesh, at its boundary). Row truth.exr (simulated sessions): the true parameters on the same mesh, "
+                "pixels whose ray first meets a front face of the mesh in Mitsuba (scored); missed: usable pixels "
+                "left out because the ray missed the mesh (grazing its boundary) or first met the back of a fold. "
+                "Row truth.exr (simulated sessions): the true parameters on the same mesh, "
                 "rendered the same way: the error the range-derived mesh and the Monte Carlo noise alone cost.", ""]
-        rows = [[m, ", ".join(map(str, h["lamps"])), h["renderer"], str(h["missed"]), _fmt(h["mean_abs"], 5),
+        rows = [[m, ", ".join(map(str, h["lamps"])), h["renderer"], str(h["n"]), str(h["missed"]),
+                 _fmt(h["mean_abs"], 5),
                  _fmt(h["relative_rmse"], pct=True), _fmt(h["psnr"], 2), _fmt(h["si_psnr"], 2)]
                 for m, h in mitsuba.items()]
-        out += [_table(["method", "lamps", "renderer", "missed", "mean abs", "relative RMSE", "PSNR dB",
+        out += [_table(["method", "lamps", "renderer", "scored", "missed", "mean abs", "relative RMSE", "PSNR dB",
                         "SI-PSNR dB"], rows), ""]
     out += ["## Wall time per stage (s)", ""]
     stages: list[str] = []
@@ -348,8 +353,8 @@ def write_report(session_path: str | Path, out: str | Path | None = None,
     before anything is written, where the extra is not installed).
 
     events receives the report's stages as EstimationEvents (stage REPORT, the last one DONE): reading the
-    results at 0, the held-out predictions at 5%, each figure written at 10% + 85% of the figures done, the
-    summary and report.md at 95%.
+    results at 0, the held-out predictions at 5%, the Mitsuba re-render (where asked) at 7%, each figure written
+    at 10% + 85% of the figures done, the summary and report.md at 95%.
     """
     if mitsuba is not None:
         require_mitsuba(mitsuba)

@@ -113,3 +113,9 @@ def test_report_mitsuba_without_the_extra_is_one_line_exit_2_and_writes_nothing(
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and 'pip install "refscan[mitsuba]"' in err
     assert not out.exists()
+
+
+def test_report_mitsuba_spp_below_1_is_one_line_exit_2(sphere, tmp_path, capsys):
+    assert main(["report", str(sphere.path), "--mitsuba", "--mitsuba-spp", "0", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--mitsuba-spp 0 is invalid" in err
