@@ -6,9 +6,10 @@ it (app/methods/export/surface.py), given to Mitsuba in memory as a mesh with th
 textures of refscan's RIG BSDF (`refscan_rig`, one-sided, sim/mitsuba/bsdf.py). Each held-out lamp is rendered by
 Mitsuba's `path` integrator with all interreflections (max_depth = the simulator's bounces + 2, Russian roulette
 off) along the rig's pixel-centre rays, the lamp moved to its column-j position for column j (RIG.md), each ray
-nudged by a small fraction of a pixel so it does not pass exactly through a mesh vertex (mitsuba_render.py's
-NUDGE_COLUMN, NUDGE_ROW). The render is scored against the capture with estimation.core.metrics.heldout_errors
-(the report's held-out metrics), on the usable pixels whose ray hit the mesh in Mitsuba.
+nudged by a small fraction of a pixel (mitsuba_render.py's NUDGE_COLUMN, NUDGE_ROW, in the diagonal direction
+that makes it meet its own vertex on a front face: own_vertex_rays) so it does not pass exactly through it.
+The render is scored against the capture with estimation.core.metrics.heldout_errors (the report's held-out
+metrics), on the usable pixels whose ray meets its own vertex on a front face.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ DEFAULT_BOUNCES = 3
 # The mesh attributes (the PLY's convention, ply.VERTEX_PROPERTIES) the BSDF's textures read.
 ATTRIBUTES = {"rho_d": "vertex_rho_d_color", "rho_s": "vertex_rho_s_color", "sigma": "vertex_sigma"}
 LAMP = "lamp"
+# The nudges tried (own_vertex_rays): the signs of export's (NUDGE_COLUMN, NUDGE_ROW), the export's own first.
+NUDGE_SIGNS = ((1, 1), (-1, 1), (1, -1), (-1, -1))
+# How close (in row pitches) a nudged ray's first hit must be to its pixel's vertex: the nudge moves it by
+# 2e-5 of a pixel, so a hit this far away is on another part of the mesh.
+NEAR_VERTEX = 0.01
 
 
 @dataclass(frozen=True)
@@ -106,9 +112,8 @@ def render_lamps(mi: ModuleType, session: Session, maps: dict[str, np.ndarray], 
                           LAMP: {"type": "point", "position": [0.0, 0.0, 0.0],
                                  "intensity": {"type": "uniform", "value": 1.0}}})
     params = mi.traverse(scene)
-    origins, dirs = rig_rays(rig_json(rig, 0, 0), (NUDGE_COLUMN, NUDGE_ROW))
-    rows, cols = origins.shape[:2]
-    hit = front_hits(mi, scene, origins.reshape(-1, 3), dirs.reshape(-1, 3)).reshape(rows, cols)
+    origins, dirs, hit = own_vertex_rays(mi, scene, rig_json(rig, 0, 0), surface)
+    rows, cols = hit.shape
     mean = np.zeros((len(lamps), rows, cols, 3))
     var = np.zeros_like(mean)
     depths = []
@@ -138,15 +143,39 @@ def render_lamps(mi: ModuleType, session: Session, maps: dict[str, np.ndarray], 
     return RerenderStats(mean, var, hit, tuple(depths))
 
 
-def front_hits(mi: ModuleType, scene: object, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """Whether each camera ray [n] first meets the mesh on a front face. The range mesh is seen from its front
-    only; where it folds (a 32x32 duck's neck) a ray's first hit can be the back of a face far from the pixel's
-    own vertex (measured: 50 of 464 usable pixels of a 32x32 duck, 7-8 cm away), which the one-sided BSDF shades
-    black: those pixels count as missed. Restarting such rays past the back face (up to 4 faces) found a front
-    hit for none of them (32x32 and 64x64 ducks), so it is not done."""
-    si = scene.ray_intersect(_rays(mi, origins, dirs))
-    n = np.asarray(si.n, np.float64).T.reshape(-1, 3)
-    return np.asarray(si.is_valid(), bool) & (np.einsum("ij,ij->i", n, np.asarray(dirs, np.float64)) < 0)
+def own_vertex_rays(mi: ModuleType, scene: object, layout: dict, s: ExportSurface
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rig's pixel-centre rays, each nudged so that it meets its own pixel's vertex on a front face: origins,
+    directions [R, C, 3] and whether it does [R, C].
+
+    Every pixel ray passes exactly through its vertex, where six triangles meet. One fixed nudge (export's
+    NUDGE_COLUMN, NUDGE_ROW) lands in one of them, and where the range mesh folds (a crease, a sheet bridging a
+    depth change) that one can face away from the camera, or the ray leaves the mesh at its boundary: measured,
+    134 of 392 usable pixels of a 32x32 vfold and 113 of 464 of a 32x32 duck; the one-sided BSDF shades a back
+    face black. So the four diagonal nudges of that size are tried in turn, and a pixel takes the first whose
+    first hit is front-facing within NEAR_VERTEX pixels of its vertex (then 4 and 4 of those pixels are left).
+    """
+    rows, cols = s.shape
+    vertex = np.full((rows * cols, 3), np.nan)
+    vertex[s.pixels[::-1]] = s.vertices[::-1]          # a seam copy never overrides its grid vertex
+    pitch = (layout["z_max"] - layout["z_min"]) / rows
+    base_o, dirs = rig_rays(layout)
+    origins = base_o.reshape(-1, 3).copy()
+    d = dirs.reshape(-1, 3)
+    found = np.zeros(rows * cols, bool)
+    for sc, sr in NUDGE_SIGNS:
+        todo = np.nonzero(~found & np.isfinite(vertex).all(axis=1))[0]
+        if todo.size == 0:
+            break
+        o = rig_rays(layout, (sc * NUDGE_COLUMN, sr * NUDGE_ROW))[0].reshape(-1, 3)[todo]
+        si = scene.ray_intersect(_rays(mi, o, d[todo]))
+        p = np.asarray(si.p, np.float64).T.reshape(-1, 3)
+        n = np.asarray(si.n, np.float64).T.reshape(-1, 3)
+        ok = (np.asarray(si.is_valid(), bool) & (np.einsum("ij,ij->i", n, d[todo]) < 0)
+              & (np.linalg.norm(p - vertex[todo], axis=1) < NEAR_VERTEX * pitch))
+        origins[todo[ok]] = o[ok]
+        found[todo[ok]] = True
+    return origins.reshape(rows, cols, 3), dirs, found.reshape(rows, cols)
 
 
 def _rays(mi: ModuleType, o: np.ndarray, d: np.ndarray):

@@ -305,8 +305,9 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
                 "Mitsuba 3's `path` integrator with all interreflections (max_depth = the capture's bounces + 2) "
                 "and refscan's RIG BSDF, along the rig's pixel-centre rays with the lamp at its position for each "
                 "column; no estimator shares this forward model. Metrics as in the table above, over the usable "
-                "pixels whose ray first meets a front face of the mesh in Mitsuba (scored); missed: usable pixels "
-                "left out because the ray missed the mesh (grazing its boundary) or first met the back of a fold. "
+                "pixels whose ray (nudged by 2e-5 of a pixel off its vertex, in whichever diagonal direction works) "
+                "meets its own vertex on a front face of the mesh (scored); missed: usable pixels where no nudge "
+                "does (at the mesh's boundary or a fold). "
                 "Row truth.exr (simulated sessions): the true parameters on the same mesh, "
                 "rendered the same way: the error the range-derived mesh and the Monte Carlo noise alone cost.", ""]
         rows = [[m, ", ".join(map(str, h["lamps"])), h["renderer"], str(h["n"]), str(h["missed"]),

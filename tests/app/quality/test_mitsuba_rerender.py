@@ -77,25 +77,31 @@ def test_truth_rerendered_by_mitsuba_matches_the_simulated_capture(sphere):
     ok = usable[0] & stats.hit.reshape(-1)[px] & (captured[0].sum(-1) > 0)
     c, m = captured[0][ok], stats.mean[0].reshape(-1, 3)[px][ok]
     rel = np.abs(m - c).sum(-1) / c.sum(-1)
-    # Measured at 32x32 (docs/report.md): median 0.15 %, relative RMSE 0.90 %; what is left is the range mesh's
-    # normals against the sphere's own, largest at the terminator. No Monte Carlo noise: nothing is seen twice.
-    assert ok.sum() > 0.9 * usable[0].sum()
+    # Measured at 32x32 (docs/report.md): all 512 usable pixels scored, median 0.15 %, relative RMSE 1.43 %; what
+    # is left is the range mesh's normals against the sphere's own, largest at the terminator and the silhouette.
+    # No Monte Carlo noise: on a convex object no path sees the surface twice.
+    assert ok.sum() == usable[0].sum()
     assert np.median(rel) < 0.003
-    assert np.sqrt(np.sum((m - c) ** 2) / np.sum(c**2)) < 0.012
+    assert np.sqrt(np.sum((m - c) ** 2) / np.sum(c**2)) < 0.02
     assert float(stats.variance.max()) == 0.0
 
 
 @needs_mitsuba
-def test_a_camera_ray_first_meeting_a_back_face_is_a_miss_so_no_lit_pixel_is_black(duck):
+def test_direct_light_rerendered_by_mitsuba_is_refscans_eq1_on_the_same_mesh_at_every_lit_pixel(duck):
     rd, rs, sg = duck.read_truth()
     maps = {"rho_d": rd, "rho_s": rs, "sigma": sg}
     stats = render_lamps(MI, duck, maps, [HELD_OUT], RerenderSettings(spp=1, bounces=0))
     prep = prepared_for(duck, [HELD_OUT])
     px = prep.obs.pixels
-    lit = render_direct(prep.obs, *at_points(prep, maps))[0].sum(-1) > 0
+    ref = render_direct(prep.obs, *at_points(prep, maps))[0]
+    lit = ref.sum(-1) > 0
     seen = stats.hit.reshape(-1)[px] & lit
-    assert seen.sum() > 0.7 * lit.sum()
-    assert (stats.mean[0].reshape(-1, 3)[px][seen].sum(-1) > 0).all()    # 50 of them were black before
+    got = stats.mean[0].reshape(-1, 3)[px]
+    rel = np.abs(got - ref).sum(-1)[seen] / ref.sum(-1)[seen]
+    # Measured (32x32 duck, lamp 28): 458 of 462 lit pixels seen, median 4.8e-6, worst 0.08 %. With
+    # one fixed nudge 50 lit pixels were black (their ray met the back of a fold of the mesh first).
+    assert seen.sum() >= 0.98 * lit.sum()
+    assert np.median(rel) < 1e-4 and rel.max() < 0.01
 
 
 @pytest.fixture
