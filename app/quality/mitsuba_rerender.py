@@ -62,8 +62,8 @@ class RerenderSettings:
 
 @dataclass(frozen=True)
 class RerenderStats:
-    """Mitsuba's radiance [P, R, C, 3] of each lamp, the variance of that Monte Carlo mean, and where the rays hit
-    the mesh [R, C]."""
+    """Mitsuba's radiance [P, R, C, 3] of each lamp, the variance of that Monte Carlo mean, the pixels whose ray
+    meets its own vertex on a front face [R, C] (own_vertex_rays), and the max_depth of each lamp's render."""
 
     mean: np.ndarray
     variance: np.ndarray
