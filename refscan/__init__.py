@@ -32,7 +32,7 @@ from app.methods.pipeline import (
     parse_methods,
     with_variant,
 )
-from app.session.store import Session, SessionError
+from app.session.store import REPORT, Session, SessionError
 from estimation.core.observe import observations_from_arrays
 from estimation.core.rig import SensorConfig
 from estimation.core.states import (
@@ -115,7 +115,7 @@ def estimate(session: Session, methods: Sequence[str] = ("local",), *, config: E
 def read_results(session: Session, method: str) -> MethodResult:
     """A method's recorded result in a session (results/<method>/)."""
     res = session.read_results(method)
-    source = str(session.results_dir(method) / "report.json")
+    source = str(session.results_dir(method) / REPORT)
     return MethodResult(method, res.params, res.flags, MethodReport.from_json(res.report, source=source))
 
 

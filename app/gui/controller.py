@@ -515,8 +515,7 @@ class Controller(QObject):
         self.results_method = method
         def work(report: Report, abort: threading.Event) -> tuple:
             s = open_session(path)
-            damaged = s.damaged_captures()
-            captures = {p: s.read_capture(p) for p in s.captured_lamps() if p not in damaged}   # the read-out's
+            captures = {p: s.read_capture(p) for p in s.intact_lamps()}           # what the read-out shows
             return s.read_results(method), s.rig, captures
 
         self._start("results", work, done=lambda res: self.v.results.show_results(method, *res))

@@ -64,7 +64,7 @@ def thumb(session: Session, lamp: int) -> Thumb:
 
 def _last_captures(session: Session) -> list[int]:
     """The captured lamps in capture order (manifest time stamps), newest last."""
-    lamps = [p for p in session.captured_lamps() if p not in session.damaged_captures()]
+    lamps = session.intact_lamps()
     return sorted(lamps, key=lambda p: (session.capture_entry(p) or {}).get("captured", ""))[-THUMBS:]
 
 

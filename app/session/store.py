@@ -349,6 +349,10 @@ class Session:
         """Lamps listed as captured in the manifest, sorted."""
         return sorted(int(_CAPTURE_KEY.fullmatch(k).group(1)) for k in self._captures)
 
+    def intact_lamps(self) -> list[int]:
+        """Captured lamps whose capture can be read: all listed ones but those open(damaged_ok=True) found damaged."""
+        return [p for p in self.captured_lamps() if p not in self._damaged]
+
     def capture_entry(self, lamp: int) -> dict | None:
         """The manifest entry of a lamp's capture (file, sha256, captured, meta), or None."""
         entry = self._captures.get(capture_key(lamp))
@@ -529,7 +533,7 @@ class Session:
     def info(self) -> dict:
         """A summary: object, times, versions, image size, lamps planned/captured/pending, truth, results."""
         s = self._data["session"]
-        captured = [p for p in self.captured_lamps() if p not in self._damaged]
+        captured = self.intact_lamps()
         return {
             "path": str(self._path),
             "id": s.get("id"),
