@@ -168,7 +168,7 @@ def trace_indirect(
 class Renderer:
     """Renders one scene on one rig: primary hits, range and truth are computed once and reused."""
 
-    def __init__(self, scene: Scene, rig: RigConfig, threads: int = 2) -> None:
+    def __init__(self, scene: Scene, rig: RigConfig, threads: int | None = None) -> None:
         self.scene = scene
         self.rig = rig
         self.tracer = SceneTracer(scene, threads)
@@ -203,10 +203,8 @@ class Renderer:
         return r.reshape(self.shape)
 
     def true_normals(self) -> np.ndarray:
-        """The tracer's normal of each pixel's first hit [R, C, 3] (facing the camera), NaN where the ray missed."""
-        out = np.full((len(self._dirs), 3), np.nan)
-        out[self._hit_idx] = self.primary.normals[self._hit_idx]
-        return out.reshape(*self.shape, 3)
+        """Unit normal [R, C, 3] of the true surface at each pixel's hit, facing the camera (NaN: no hit)."""
+        return np.where(self.primary.hit[:, None], self.primary.normals, np.nan).reshape(self.shape + (3,))
 
     def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ground-truth rho_d [R,C,3], rho_s [R,C,3], sigma [R,C] at each pixel's surface point (NaN: no surface)."""

@@ -30,6 +30,7 @@ class SimOptions:
     noise: str = "default"    # "none" (exact radiance, clipped) or "default" (the rig's sensor model)
     seed: int = 0
     range_noise: float = 0.0  # sd (m) of Gaussian range noise along each ray; 0 = exact ranges
+    renderer: str = "refscan"  # "refscan" (sim/render.py) or "mitsuba" (sim/mitsuba/, the optional extra)
 
     def __post_init__(self) -> None:
         """Every option checked by the name of its command-line flag; 0 is a value, never "the default"."""
@@ -41,10 +42,25 @@ class SimOptions:
         if (not isinstance(self.range_noise, (int, float)) or isinstance(self.range_noise, bool)
                 or not math.isfinite(self.range_noise) or self.range_noise < 0):
             raise ValueError(f"--range-noise {self.range_noise!r} is invalid; expected metres >= 0 (0 = exact ranges)")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"--renderer must be one of {', '.join(RENDERERS)}, not {self.renderer!r}")
 
     def render_table(self) -> dict:
         """The session's [render] table: how its range and captures were simulated (a resume repeats it)."""
         return {"spp": self.spp, "bounces": self.bounces, "noise": self.noise, "range_noise": float(self.range_noise)}
+
+
+# The forward renderers a simulated session can be made with.
+RENDERERS = ("refscan", "mitsuba")
+
+
+def make_renderer(scene: Scene, rig: RigConfig, renderer: str) -> Renderer:
+    """refscan's path tracer, or Mitsuba 3's (MitsubaUnavailable, one line, when the extra is not installed)."""
+    if renderer == "mitsuba":
+        from sim.mitsuba.render import MitsubaRenderer  # lazy: Mitsuba is the optional extra refscan[mitsuba]
+
+        return MitsubaRenderer(scene, rig)
+    return Renderer(scene, rig)
 
 
 # The largest seed a session records: session.toml stores it as a TOML (64-bit signed) integer.
@@ -94,7 +110,8 @@ def parse_lamps(text: str, n_lamps: int) -> list[int]:
 
 def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig: RigConfig,
                      options: SimOptions, held_out: Sequence[int] = (),
-                     progress: Callable[[int, int, int], None] | None = None) -> Session:
+                     progress: Callable[[int, int, int], None] | None = None, *, operator: str | None = None,
+                     notes: str | None = None) -> Session:
     """Render range, truth and one capture per lamp of a built-in scene into a new session at `out`.
 
     The session is built in a hidden temp directory beside `out` and renamed to `out` when complete, so a failure
@@ -107,7 +124,7 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
         raise SessionError(f"session {out}: a non-empty directory (or a file) already exists; choose another --out")
     try:
         with atomic_dir(out) as tmp:
-            _render_session(tmp, scene, rig, options, lamps, held_out, progress)
+            _render_session(tmp, scene, rig, options, lamps, held_out, progress, operator=operator, notes=notes)
     except MemoryError:
         raise ImageSizeError(f"simulating {rig.n_rows}x{rig.n_cols} ran out of memory; nothing was written to {out}:"
                              " choose a smaller --rows/--cols") from None
@@ -115,11 +132,12 @@ def simulate_session(out: str | Path, scene_name: str, lamps: Sequence[int], rig
 
 
 def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOptions, lamps: Sequence[int],
-                    held_out: Sequence[int], progress: Callable[[int, int, int], None] | None) -> None:
+                    held_out: Sequence[int], progress: Callable[[int, int, int], None] | None, *,
+                    operator: str | None, notes: str | None) -> None:
     """The whole simulated session written into the (new, empty) directory `path`."""
-    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed,
-                             extra={"render": options.render_table()})
-    renderer = Renderer(scene, rig)
+    renderer = make_renderer(scene, rig, options.renderer)
+    session = Session.create(path, rig, scene.name, scene=scene.name, seed=options.seed, operator=operator,
+                             notes=notes, extra={"render": options.render_table()})
     session.write_range(simulated_range(renderer, options))
     session.write_truth(*renderer.truth())
     session.set_plan(list(lamps))
@@ -128,7 +146,8 @@ def _render_session(path: Path, scene: Scene, rig: RigConfig, options: SimOption
     todo = list(lamps) + [p for p in held_out if p not in lamps]
     for k, lamp in enumerate(todo):
         img = simulated_capture(renderer, [lamp], options, lamp)
-        session.write_capture(lamp, img, spp=options.spp, bounces=options.bounces, noise=options.noise)
+        session.write_capture(lamp, img, spp=options.spp, bounces=options.bounces, noise=options.noise,
+                              renderer=options.renderer)
         session.log("capture", lamp=lamp)
         if progress:
             progress(k + 1, len(todo), lamp)

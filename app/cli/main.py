@@ -12,7 +12,8 @@ from pathlib import Path
 
 from app.acquisition import planning, scan
 from app.acquisition.devices import load_lab
-from app.acquisition.simulate import SimOptions, parse_lamps, simulate_session
+from app.acquisition.simulate import RENDERERS, SimOptions, parse_lamps, simulate_session
+from app.cli import export as export_cli
 from app.cli import quality as quality_cli
 from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
@@ -20,11 +21,12 @@ from app.configs import rig_for
 from app.image_size import check_fits, check_side
 from app.methods.method_report import ImageError, MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
-from app.quality import bench, bench_acquire, sweep
+from app.quality import bench, bench_acquire, crosscheck, geometry_check, sweep
 from app.quality.report import format_outcome, write_report
 from app.session.store import Session, software_version
 from estimation.core.rig import MIN_COLS, MIN_ROWS
 from estimation.planning.planner import CLASSIFICATIONS, PLANNERS
+from sim.mitsuba.runtime import MitsubaUnavailable, load_mitsuba
 from sim.scenes import SCENE_NAMES
 
 # --rows/--cols help of simulate and plan (app.cli.scan words its own for scan and sim-lab).
@@ -59,6 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lamps", default="all", help="'all' or a comma list such as 0,5,11")
     p.add_argument("--held-out", default="", help="extra lamps captured but not used for estimation")
     p.add_argument("--out", required=True, help="new session directory")
+    scan_cli.add_provenance_args(p)
+    p.add_argument("--renderer", choices=RENDERERS, default="refscan",
+                   help="refscan's own path tracer (default) or Mitsuba 3's path integrator (the optional extra: "
+                        'python -m pip install "refscan[mitsuba]"; docs/simulator.md)')
     _add_sim_args(p)
 
     p = sub.add_parser("info", help="print what a recorded session holds")
@@ -92,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     scan_cli.add_scan_parser(sub)
     scan_cli.add_sim_lab_parser(sub)
     quality_cli.add_parsers(sub)
+    export_cli.add_parser(sub)
 
     p = sub.add_parser("demo", help="run the main job on the simulated default")
     p.add_argument("--out", help="where to write the demo session (default: a new folder under ./refscan-demo)")
@@ -115,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", metavar="SESSION_OR_SCENE", help="sweep every method's quality knob on a recorded "
                    "session (left untouched) or a simulated scene: wall time and errors per setting")
     p.add_argument("--plot", help="with --sweep: the error-against-run-time plot (PNG)")
+    p.add_argument("--geometry", action="store_true", help="the direct model at the true parameters on the "
+                   "range-derived surface against the simulator's direct render, every scene (docs/simulator.md)")
+    p.add_argument("--geometry-size", type=int, default=geometry_check.GEOMETRY_SIZE,
+                   help=f"rows and columns of the --geometry scans (default {geometry_check.GEOMETRY_SIZE})")
+    p.add_argument("--crosscheck", action="store_true",
+                   help="refscan's renderer against Mitsuba 3's on every built-in scene (range, direct, GI) and their "
+                        "speed side by side (needs the extra refscan[mitsuba]; docs/simulator.md)")
 
     p = sub.add_parser("gui", help="the operator GUI (PySide6); --screenshot renders one view to a PNG")
     p.add_argument("session", nargs="?", help="a recorded session to open")
@@ -132,11 +146,15 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     rig = rig_for(a.rig, a.rows, a.cols)
     lamps = parse_lamps(a.lamps, rig.n_lamps)
     held = parse_lamps(a.held_out, rig.n_lamps) if a.held_out.strip() else []
-    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed, range_noise=a.range_noise)
+    opts = SimOptions(spp=a.spp, bounces=a.bounces, noise=a.noise, seed=a.seed, range_noise=a.range_noise,
+                      renderer=a.renderer)
+    if opts.renderer == "mitsuba":
+        load_mitsuba()   # a missing extra is one line before anything is shown or written
     total = len(lamps) + len([p for p in held if p not in lamps])
     with ProgressBar(total, f"simulate {a.scene}") as bar:
         session = simulate_session(a.out, a.scene, lamps, rig, opts, held,
-                                   progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"))
+                                   progress=lambda k, n, lamp: bar.update(k, f"lamp {lamp}"), operator=a.operator,
+                                   notes=a.notes)
     print(f"wrote session {session.path} ({rig.n_rows}x{rig.n_cols}, {total} captures)")
     return 0
 
@@ -144,7 +162,9 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 def format_info(info: dict) -> str:
     """Session summary lines."""
     rows = [
-        ("session", info["path"]), ("object", info["object"]), ("created", info["created"]),
+        ("session", info["path"]), ("id", info["id"] or "- (recorded before ids)"), ("object", info["object"]),
+        ("operator", info["operator"] or "-"), ("notes", " ".join(info["notes"].split()) or "-"),
+        ("created", info["created"]),
         ("software", f"refscan {info['software_version']} (format {info['format_version']})"),
         ("size", "x".join(map(str, info["size"]))),
         ("scene", info["scene"] or "-"),
@@ -152,6 +172,7 @@ def format_info(info: dict) -> str:
         ("planned", ",".join(map(str, info["planned"])) or "-"),
         ("captured", f"{len(info['captured'])}: " + (",".join(map(str, info["captured"])) or "-")),
         ("held out", ",".join(map(str, info["held_out"])) or "-"),
+        ("damaged", ",".join(map(str, info["damaged"])) or "-"),
         ("missing", ",".join(map(str, info["missing"])) or "-"),
         ("truth", "yes" if info["truth"] else "no"),
         ("results", ",".join(info["results"]) or "-"),
@@ -285,9 +306,14 @@ def check_bench_numbers(size: int, repeat: int) -> None:
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire; all of them when none is given)."""
+    """refscan bench: the parts asked for (--sim, --plan, --estimate, --acquire, --geometry; all but --sweep when none
+    is given)."""
     check_bench_numbers(a.size, a.repeat)
-    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep)
+    if a.geometry:
+        if a.geometry_size < MIN_COLS:
+            raise UsageError(f"--geometry-size {a.geometry_size} is invalid; expected an integer >= {MIN_COLS}")
+        check_fits(rig_for(None).with_size(a.geometry_size, a.geometry_size))
+    every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep or a.geometry or a.crosscheck)
     result: dict = {"machine": bench.machine()}
     parts = [
         ("sim", a.sim, lambda: bench.bench_sim(rig_for(None), repeat=a.repeat), bench.format_sim),
@@ -297,11 +323,15 @@ def cmd_bench(a: argparse.Namespace) -> int:
                                                               photons=parse_photon_settings(a.photons)),
          bench.format_estimate),
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
+        ("geometry", a.geometry, lambda: geometry_check.bench_geometry(rig_for(None), size=a.geometry_size),
+         geometry_check.format_geometry),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
          sweep.format_sweep),
+        ("crosscheck", a.crosscheck, lambda: crosscheck.run_crosscheck(rig_for(None), repeat=a.repeat),
+         crosscheck.format_crosscheck),
     ]
     for name, asked, run, fmt in parts:
-        if asked or (every and name != "sweep"):
+        if asked or (every and name not in ("sweep", "crosscheck")):
             result[name] = run()
             if not a.json:
                 print(fmt(result[name]), flush=True)
@@ -312,7 +342,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "estimate": cmd_estimate, "plan": cmd_plan,
             "demo": cmd_demo, "bench": cmd_bench, "scan": scan_cli.cmd_scan, "sim-lab": scan_cli.cmd_sim_lab,
-            "gui": cmd_gui, **quality_cli.COMMANDS}
+            "gui": cmd_gui, **quality_cli.COMMANDS, **export_cli.COMMANDS}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -323,7 +353,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("refscan: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, MitsubaUnavailable) as e:
         if os.environ.get("REFSCAN_DEBUG"):
             raise
         print(f"refscan: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)

@@ -29,6 +29,7 @@ from app.gui.imaging import auto_exposure, to_qimage, tone_map
 from app.gui.lab_link import LabLink
 from app.gui.loaders import PlanPair, Snapshot, Thumb, log_text, open_session, plan_view_data, snapshot, thumb
 from app.gui.message_bar import MessageBar
+from app.gui.recent import LABS, SESSIONS, remember
 from app.gui.render_thread import FrameRequest, RenderThread
 from app.gui.session_panel import SessionPanel
 from app.gui.views.capture_view import CaptureView
@@ -185,6 +186,7 @@ class Controller(QObject):
             link.close()
             return
         self.link = link
+        self.v.devices.show_recent(remember(LABS, str(link.spec.path)))
         self._show_rows(rows)
         self.notice(f"connected: {link.devices.digitizer.device}, {link.devices.lamp_bank.device}; "
                     f"{LAMPS_ALL_OFF}")
@@ -231,8 +233,9 @@ class Controller(QObject):
 
     # ------------------------------------------------------------ session
 
-    def new_session(self, name: str, rig_path: str, rows: int, cols: int, out: str) -> None:
-        """Create a session folder (recording the lab it is scanned in), then open it."""
+    def new_session(self, name: str, rig_path: str, rows: int, cols: int, out: str, operator: str = "",
+                    notes: str = "") -> None:
+        """Create a session folder (recording the lab it is scanned in, the operator and notes), then open it."""
         if not out:
             self.error("new session: choose an output folder")
             return
@@ -247,7 +250,8 @@ class Controller(QObject):
                 if link.simulated:
                     extra["render"] = link.render_table()
             s = Session.create(out, rig, name or "object", scene=table.scene if table else None,
-                               seed=table.options.seed if table else None, extra=extra)
+                               seed=table.options.seed if table else None, extra=extra,
+                               operator=operator or None, notes=notes or None)
             if link is not None:
                 link.use_session(s)
             return s.path
@@ -296,6 +300,8 @@ class Controller(QObject):
         if snap.path != self.session_path:
             return
         self.snap = snap
+        if first:
+            self.v.session.show_recent(remember(SESSIONS, str(Path(snap.path).resolve())))
         self.v.session.show_steps(str(snap.path), snap.summary, snap.steps)
         if snap.range_image is not None:
             self.v.range.show_range(snap.range_image, snap.normals, snap.rig)
@@ -509,7 +515,8 @@ class Controller(QObject):
         self.results_method = method
         def work(report: Report, abort: threading.Event) -> tuple:
             s = open_session(path)
-            return s.read_results(method), s.rig
+            captures = {p: s.read_capture(p) for p in s.intact_lamps()}           # what the read-out shows
+            return s.read_results(method), s.rig, captures
 
         self._start("results", work, done=lambda res: self.v.results.show_results(method, *res))
 

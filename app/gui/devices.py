@@ -21,6 +21,7 @@ from PySide6.QtWidgets import (
 
 from app.acquisition.turntable import scene_names
 from app.gui.lab_link import DeviceRow
+from app.gui.recent import LABS, RecentBox, recent
 
 
 class DevicesPanel(QGroupBox):
@@ -38,6 +39,9 @@ class DevicesPanel(QGroupBox):
         browse = QPushButton("…")
         browse.setMaximumWidth(28)
         browse.clicked.connect(self._browse)
+        self.recent_labs = RecentBox("recent ...", "no recent labs",
+                                     "lab files connected to before (remembered between runs)", recent(LABS))
+        self.recent_labs.picked.connect(self.lab_edit.setText)
         self.scene_combo = QComboBox()
         self.scene_combo.addItems(list(scene_names()))
         self.scene_combo.setCurrentText("duck")
@@ -65,12 +69,17 @@ class DevicesPanel(QGroupBox):
         self._layout(browse)
         self.set_connected(False)
 
+    def show_recent(self, paths: list[str]) -> None:
+        """The remembered lab files, newest first."""
+        self.recent_labs.show_paths(paths)
+
     def _layout(self, browse: QPushButton) -> None:
         """Arrange the widgets."""
         row1 = QHBoxLayout()
         row1.addWidget(QLabel("lab config"))
         row1.addWidget(self.lab_edit, 1)
         row1.addWidget(browse)
+        row1.addWidget(self.recent_labs)
         row2 = QHBoxLayout()
         row2.addWidget(QLabel("simulated scene"))
         row2.addWidget(self.scene_combo)

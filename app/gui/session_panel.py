@@ -12,12 +12,14 @@ from PySide6.QtWidgets import (
     QLineEdit,
     QListWidget,
     QListWidgetItem,
+    QPlainTextEdit,
     QPushButton,
     QSpinBox,
     QVBoxLayout,
     QWidget,
 )
 
+from app.gui.recent import SESSIONS, RecentBox, recent
 from app.gui.steps import Step, next_step
 
 
@@ -35,7 +37,8 @@ def _browse_row(edit: QLineEdit, pick) -> QHBoxLayout:
 class SessionPanel(QGroupBox):
     """New (object, rig config, size, output folder) or Open (a session folder); the checklist below."""
 
-    new_requested = Signal(str, str, int, int, str)   # object name, rig config ("" = default), rows, cols, folder
+    # object name, rig config ("" = default), rows, cols, folder, operator, notes
+    new_requested = Signal(str, str, int, int, str, str, str)
     open_requested = Signal(str)
 
     def __init__(self, rig_path: str, parent: QWidget | None = None) -> None:
@@ -49,12 +52,21 @@ class SessionPanel(QGroupBox):
             s.setValue(0)
         self.out_edit = QLineEdit()
         self.out_edit.setPlaceholderText("new, empty folder")
+        self.operator_edit = QLineEdit()
+        self.operator_edit.setPlaceholderText("who runs the session")
+        self.notes_edit = QPlainTextEdit()
+        self.notes_edit.setPlaceholderText("notes on the object and the session (recorded in session.toml)")
+        self.notes_edit.setMaximumHeight(60)
         self.new_button = QPushButton("New session")
         self.new_button.clicked.connect(self._new)
         self.open_edit = QLineEdit()
         self.open_edit.setPlaceholderText("recorded session folder")
         self.open_button = QPushButton("Open")
         self.open_button.clicked.connect(lambda: self.open_requested.emit(self.open_edit.text().strip()))
+        self.recent_combo = RecentBox("recent sessions ...", "no recent sessions",
+                                      "sessions opened before (remembered between runs); choose one to open it",
+                                      recent(SESSIONS))
+        self.recent_combo.picked.connect(self._open_recent)
         self.path_label = QLabel("no session")
         self.path_label.setWordWrap(True)
         self.checklist = QListWidget()
@@ -76,12 +88,15 @@ class SessionPanel(QGroupBox):
         size.addStretch(1)
         form.addRow("rows x cols", size)
         form.addRow("output folder", _browse_row(self.out_edit, self._pick_out))
+        form.addRow("operator", self.operator_edit)
+        form.addRow("notes", self.notes_edit)
         open_row = _browse_row(self.open_edit, self._pick_open)
         open_row.addWidget(self.open_button)
         box = QVBoxLayout(self)
         box.addLayout(form)
         box.addWidget(self.new_button)
         box.addLayout(open_row)
+        box.addWidget(self.recent_combo)
         box.addWidget(self.path_label)
         box.addWidget(self.checklist)
         box.addWidget(self.next_label)
@@ -105,10 +120,20 @@ class SessionPanel(QGroupBox):
             self.open_edit.setText(path)
             self.open_requested.emit(path)
 
+    def show_recent(self, paths: list[str]) -> None:
+        """The remembered sessions, newest first."""
+        self.recent_combo.show_paths(paths)
+
+    def _open_recent(self, path: str) -> None:
+        """Open a remembered session."""
+        self.open_edit.setText(path)
+        self.open_requested.emit(path)
+
     def _new(self) -> None:
         """Ask for a new session with the form's values."""
         self.new_requested.emit(self.object_edit.text().strip(), self.rig_edit.text().strip(),
-                                self.rows_spin.value(), self.cols_spin.value(), self.out_edit.text().strip())
+                                self.rows_spin.value(), self.cols_spin.value(), self.out_edit.text().strip(),
+                                self.operator_edit.text().strip(), self.notes_edit.toPlainText().strip())
 
     def show_steps(self, path: str, summary: str, steps: list[Step]) -> None:
         """Show the open session and which of its steps are done."""

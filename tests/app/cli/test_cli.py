@@ -122,6 +122,16 @@ def test_estimate_on_the_smallest_session_writes_every_method_s_results(tmp_path
     assert Session.open(out).results_methods() == ["local", "photon", "radiosity"]
 
 
+@pytest.mark.parametrize("scene", ["facets", "grooves"])
+def test_the_sharp_featured_scenes_simulate_and_estimate_at_64x64(tmp_path, capsys, scene):
+    out = tmp_path / scene
+    assert run(capsys, "simulate", "--scene", scene, "--lamps", "5,17,29,41,47,54", "--out", str(out), "--rows", "64",
+               "--cols", "64", "--spp", "2", "--bounces", "1")[0] == 0
+    code, stdout, err = run(capsys, "estimate", str(out))
+    assert code == 0, err
+    assert Session.open(out).results_methods() == ["local"] and "rho_d err" in stdout
+
+
 def test_estimate_refuses_a_results_folder_that_is_a_symlink(small_session, tmp_path, capsys):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
@@ -166,7 +176,19 @@ def test_sim_lab_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
 
 @pytest.mark.parametrize("bad,named", [(["--estimate", "--size", "0"], "--size 0"),
                                        (["--estimate", "--size", "100000"], "100000x100000"),
-                                       (["--sim", "--repeat", "0"], "--repeat 0")])
+                                       (["--sim", "--repeat", "0"], "--repeat 0"),
+                                       (["--geometry", "--geometry-size", "2"], "--geometry-size 2"),
+                                       (["--geometry", "--geometry-size", "100000"], "100000x100000")])
 def test_bench_with_a_bad_number_is_one_line_exit_2(capsys, bad, named):
     code, out, err = run(capsys, "bench", *bad)
     assert code == 2 and err.count("\n") == 1 and named in err and out == ""
+
+
+def test_simulate_records_operator_and_notes_and_info_shows_them(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert run(capsys, "simulate", "--scene", "sphere", "--lamps", "5", "--out", str(out), "--rows", "8", "--cols",
+               "8", "--bounces", "0", "--operator", "R. Mori", "--notes", "test piece")[0] == 0
+    code, text, _ = run(capsys, "info", str(out), "--json")
+    info = json.loads(text)
+    assert code == 0 and (info["operator"], info["notes"]) == ("R. Mori", "test piece") and len(info["id"]) == 36
+    assert "operator: R. Mori" in run(capsys, "info", str(out))[1]

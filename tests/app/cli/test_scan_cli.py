@@ -9,10 +9,11 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
-from labkit import CONFIGS, quick_lab_toml, with_line
+from labkit import CONFIGS, quick_lab_toml, sim_lab_process, with_line
 
 from app.cli.main import main
 from app.session.store import Session
@@ -175,6 +176,27 @@ def test_the_range_noise_is_recorded(reference: Path) -> None:
     assert Session.open(reference).manifest["render"]["range_noise"] == 0.0002
 
 
+def test_a_scan_records_its_operator_and_notes_and_a_resume_logs_who_resumed(lab_toml: Path, tmp_path: Path,
+                                                                            capsys) -> None:
+    out = tmp_path / "s"
+    args = ["--scene", "sphere", "--rows", "16", "--cols", "16", "--spp", "1", "--bounces", "0"]
+    assert main(["scan", "--lab", str(lab_toml), "--out", str(out), "--operator", "K. Ito", "--notes", "run 1",
+                 *args]) == 0
+    s = Session.open(out)
+    assert (s.operator, s.notes) == ("K. Ito", "run 1") and s.id
+    assert main(["scan", "--resume", str(out), "--operator", "M. Sato"]) == 0
+    assert Session.open(out).read_log()[-1]["event"] == "acquisition_finished"
+    assert [r["operator"] for r in Session.open(out).read_log() if r["event"] == "resumed_by"] == ["M. Sato"]
+    assert Session.open(out).operator == "K. Ito"                           # the session's own record stays
+
+
+def test_notes_on_resume_are_refused(reference: Path, tmp_path: Path, capsys) -> None:
+    copy = shutil.copytree(reference, tmp_path / "copy")
+    code = main(["scan", "--resume", str(copy), "--notes", "later"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "--notes are recorded when a session is created" in err
+
+
 def test_scene_with_a_real_lab_is_refused(tmp_path: Path, capsys) -> None:
     code = main(["scan", "--lab", str(CONFIGS / "lab-example.toml"), "--scene", "vase", "--out", str(tmp_path / "s")])
     assert code == 2 and "--scene only applies to a simulated lab" in capsys.readouterr().err
@@ -194,28 +216,13 @@ def test_real_lab_without_its_hardware_fails_naming_the_port_and_records_nothing
 
 
 def test_sim_lab_serves_a_scan_from_another_process_until_ctrl_c(lab_toml: Path, tmp_path: Path) -> None:
-    proc = subprocess.Popen(refscan("sim-lab", "--config", lab_toml, "--scene", "sphere", "--rows", 32, "--cols", 32),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    try:
-        lines = []
-        while not lines or not lines[-1].startswith("running"):
-            line = proc.stdout.readline()
-            assert line, proc.stderr.read()
-            lines.append(line.strip())
-        found = dict(line.split(": ", 1) for line in lines if ": " in line)
-        tty, (host, port) = found["digitizer serial port"], found["relay board modbus tcp"].rsplit(":", 1)
-        assert tty.startswith("/dev/") and host == "127.0.0.1"
-        text = lab_toml.read_text().replace('port = ""', f'port = "{tty}"', 1).replace("port = 0", f"port = {port}", 1)
-        lab = tmp_path / "lab-running.toml"
-        lab.write_text(text)
-        run_to_end("scan", "--lab", lab, "--out", tmp_path / "s", "--rows", 32, "--cols", 32)
+    with sim_lab_process(lab_toml, tmp_path, "--scene", "sphere", "--rows", 32, "--cols", 32) as lab:
+        assert lab.address[0] == "127.0.0.1"
+        assert tomllib.loads(lab.lab_toml.read_text())["digitizer"]["port"].startswith("/dev/")
+        run_to_end("scan", "--lab", lab.lab_toml, "--out", tmp_path / "s", "--rows", 32, "--cols", 32)
         session = Session.open(tmp_path / "s", verify=True)
         assert session.plan and session.pending_lamps() == []
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=10) == 0
-    finally:
-        proc.kill()
-        proc.wait()
+    assert lab.proc.returncode == 0                      # Ctrl-C ends the simulated lab cleanly
 
 
 @pytest.mark.parametrize("bad,named", [
