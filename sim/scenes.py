@@ -59,10 +59,17 @@ class Scene:
     revolution: tuple[Callable[[np.ndarray], np.ndarray], float, float] | None = None
     # exact ellipsoids behind a mesh of icospheres: the renderer intersects these instead of the mesh
     ellipsoids: tuple[Ellipsoid, ...] = ()
+    # the smooth shading's vertex normals [V, 3] where the mesh brings its own (a scan's grid mesh, shaded with the
+    # normals refscan estimated for it); None: area-weighted
+    shading_normals: np.ndarray | None = None
 
     def vertex_normals(self) -> np.ndarray:
-        """Unit area-weighted outward vertex normals, shared across vertices at the same position."""
-        return _welded_vertex_normals(np.asarray(self.mesh.vertices), np.asarray(self.mesh.faces))
+        """Unit outward vertex normals of the smooth shading: shading_normals where given, else area-weighted ones
+        shared across vertices at the same position."""
+        welded = _welded_vertex_normals(np.asarray(self.mesh.vertices), np.asarray(self.mesh.faces))
+        if self.shading_normals is None:
+            return welded
+        return np.where(np.isfinite(self.shading_normals).all(1)[:, None], self.shading_normals, welded)
 
 
 class UnknownSceneError(ValueError):
@@ -654,9 +661,10 @@ def _spot_smooth_scene() -> Scene:
 def scanned_surface_scene(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
                           params: tuple[np.ndarray, np.ndarray, np.ndarray], vertex_point: np.ndarray) -> Scene:
     """A scan's grid mesh as a scene whose reflectance is params [M] at its points (vertex_point [V]: the point of
-    each vertex, -1 for none), interpolated across each triangle; one-sided like refscan's model of the scan (a
-    black copy 0.2 mm inside absorbs what reaches a back), so the object is exactly the surface refscan sees and
-    a comparison with it is of the light transport and the inversion alone, not of the unscanned surface."""
+    each vertex, -1 for none), interpolated across each triangle, and shaded with the scan's own vertex `normals`;
+    one-sided like refscan's model of the scan (a black copy 0.2 mm inside absorbs what reaches a back), so the
+    object is exactly the surface refscan sees and a comparison with it is of the light transport and the
+    inversion alone, not of the unscanned surface or the normals."""
     ok = np.isfinite(normals).all(1)
     inner = vertices - 2e-4 * np.where(ok[:, None], normals, 0.0)
     nv, nf = len(vertices), len(faces)
@@ -671,4 +679,5 @@ def scanned_surface_scene(vertices: np.ndarray, faces: np.ndarray, normals: np.n
         rs = np.einsum("mc,mck->mk", b, params[1][c]) * outer[:, None]
         return rd, rs, np.where(outer, np.einsum("mc,mc->m", b, params[2][c]), 0.1)
 
-    return Scene("scanned", "a scan's grid mesh, one-sided", mesh, None, True, False, material)
+    return Scene("scanned", "a scan's grid mesh, one-sided", mesh, None, True, False, material,
+                 shading_normals=np.vstack([normals, -normals]))

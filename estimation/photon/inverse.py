@@ -230,15 +230,21 @@ def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, s
                    min_sources: int = 1, nearest: int = 8, rows: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Beyond 5.4: points without an estimate take the median of the `nearest` source points within `rows` rows
     of theirs (grid distance, wrapping in phi), channel by channel; values [N, K], source [N] bool -> values,
-    filled [N]. Robust where 5.4's interpolation copies the two nearest single estimates: a window with fewer
-    than min_sources sources is left as it is."""
-    n_cols = shape[1]
+    filled [N]. Robust where 5.4's interpolation copies the two nearest single estimates: a window that holds
+    fewer than `nearest` sources grows by `rows` rows a side until it does (a median of two or three lobes is
+    one odd lobe: the duck's row 32 took a 0.5 rad lobe from the three in its window), and a window with fewer
+    than min_sources sources even then is left as it is."""
+    n_rows, n_cols = shape
     out = np.array(values, np.float64)
     filled = np.zeros(len(values), bool)
     r_of, c_of = pixels // n_cols, pixels % n_cols
     for r in np.unique(r_of[~source]):
         tgt = np.nonzero((r_of == r) & ~source)[0]
-        src = np.nonzero(source & (np.abs(r_of - r) <= rows))[0]
+        reach = rows
+        src = np.nonzero(source & (np.abs(r_of - r) <= reach))[0]
+        while len(src) < nearest and reach < n_rows:
+            reach += max(rows, 1)
+            src = np.nonzero(source & (np.abs(r_of - r) <= reach))[0]
         if len(src) < max(1, min_sources):
             continue
         dc = np.abs(c_of[tgt][:, None] - c_of[src][None])

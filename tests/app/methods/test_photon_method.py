@@ -129,8 +129,9 @@ def test_glossy_fold_scanned_whole_rho_d_is_flat_with_method_three_where_method_
     estimate_session(s, ["local", "radiosity", "photon"],
                      config(photons=1_600_000, column_bins=32, gap_cap=1.0, straight_turn_deg=0.0))
     iii, ii = fold_bands(s, "photon"), fold_bands(s, "radiosity")
-    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured +1.3, +0.3, -0.8, +0.3, +0.7 %
-                                           # (photon seeds 1, 2: max 1.4, 1.0 %)
+    assert np.abs(iii).max() < 0.02        # every band (Fig. 21); measured -0.1, +0.2, -1.0, -0.3, +0.3 % (the
+                                           # scene shaded with the scan's crease-aware normals: with area-weighted
+                                           # ones, which the methods do not use, the fold line was +2.6 %)
     assert ii.min() > 0.06                 # method II counts specular interreflection as albedo; measured +7..+14 %
 
 
@@ -202,8 +203,10 @@ def test_duck_rho_d_of_method_three_has_no_tail_of_lobes_that_took_albedo(duck):
     for r in res.values():
         ok &= diffuse_state(r.flags) == ESTIMATED
     err = np.abs(res["photon"].params["rho_d"] - truth[0]).mean(-1)[ok] / truth[0].mean(-1)[ok]
-    assert err.mean() < 0.03                    # measured 2.15 % on the 3631 points all three estimate (was 3.5 %)
-    assert (err > 0.2).sum() < 0.02 * ok.sum()  # measured 9 points; was 125 (46 with 5.4's row interpolation)
+    assert err.mean() < 0.03                    # measured 2.01 % on the 3554 points all three estimate (was 3.5 %)
+    # measured 5 points; was 125 (46 with 5.4's row interpolation; 89 while the lobe fill's window stayed at two
+    # rows a side, where it held only three lobes, two of them 0.5 rad wide)
+    assert (err > 0.2).sum() < 0.02 * ok.sum()
 
 
 def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):

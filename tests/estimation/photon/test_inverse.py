@@ -76,3 +76,30 @@ def test_joint_variant_keeps_its_last_iterate_for_every_point(fold):
     assert seen == [(it["iteration"], it["error"]) for it in res.iterations]
     chi2 = [it["chi2"] for it in res.iterations]
     assert all(b <= a for a, b in zip(chi2, chi2[1:], strict=False))
+
+
+def test_lobe_fill_grows_its_window_past_a_few_odd_lobes():
+    # row 0 is unmeasured; its window (rows 0-2) holds two odd broad lobes and one good one; row 3 holds many good
+    # lobes. The median of the three would be odd; the grown window's median of the nearest 8 is the good lobe.
+    from estimation.photon.inverse import neighbour_fill
+    shape = (8, 16)
+    pixels = np.arange(8 * 16)
+    values = np.zeros((len(pixels), 2))
+    source = np.zeros(len(pixels), bool)
+    for col, lobe in ((2, (0.09, 0.5)), (8, (0.10, 0.55)), (12, (0.25, 0.12))):
+        values[2 * 16 + col], source[2 * 16 + col] = lobe, True
+    values[3 * 16:4 * 16], source[3 * 16:4 * 16] = (0.25, 0.12), True
+    out, filled = neighbour_fill(values, source, pixels, shape, 3, 8, 2)
+    assert filled[:16].all()
+    assert np.allclose(out[:16], (0.25, 0.12))
+
+
+def test_lobe_fill_leaves_a_window_with_too_few_sources_even_when_grown():
+    from estimation.photon.inverse import neighbour_fill
+    shape = (6, 8)
+    pixels = np.arange(6 * 8)
+    values = np.full((len(pixels), 2), -1.0)
+    source = np.zeros(len(pixels), bool)
+    values[[5, 40]], source[[5, 40]] = (0.2, 0.1), True
+    out, filled = neighbour_fill(values, source, pixels, shape, 3, 8, 2)
+    assert not filled.any() and np.array_equal(out, values)
