@@ -37,6 +37,7 @@ from estimation.core.observe import observations_from_arrays
 from estimation.core.rig import SensorConfig
 from estimation.core.states import (
     ESTIMATED,
+    NOTE_LOW_NORMAL_CONFIDENCE,
     NOTE_NAMES,
     STATE_NAMES,
     diffuse_state,
@@ -48,7 +49,7 @@ from estimation.planning.planner import PlannerConfig
 from sim.scenes import SCENE_NAMES
 
 __all__ = [
-    "ESTIMATED", "NOTE_NAMES", "STATE_NAMES", "diffuse_state", "overall_state", "specular_state",
+    "ESTIMATED", "NOTE_LOW_NORMAL_CONFIDENCE", "NOTE_NAMES", "STATE_NAMES", "diffuse_state", "overall_state", "specular_state",
     "EXPORT_FORMATS", "ExportResult", "export",
     "EstimationConfig", "EstimationEvent", "LocalConfig", "LocalResult", "MethodReport", "MethodResult",
     "PlanOutcome", "PlannerConfig", "SCENE_NAMES", "SensorConfig", "Session", "SessionError", "estimate",

@@ -39,6 +39,8 @@ class NormalConfig:
     scales: tuple[int, ...] = (1, 2, 3)   # window half-widths tried: 3x3, 5x5, 7x7
     min_points: int = 4                   # a candidate fit needs this many points (3 leave no residual)
     noise_sigmas: float = 3.0             # residuals within this many noise SDs (estimated per image) are noise
+    noise_quantile: float = 0.1           # the image's noise: this quantile of the 5x5 centred quadric residuals
+                                          # (a low one: on a faceted object most windows straddle a crease)
     smooth_ratio: float = 4.0             # the centred fit stays while its residual <= this x the best one-sided
     grow_ratio: float = 1.5               # a larger centred window is taken while its residual <= this x the last
     accept_ratio: float = 1.5             # one-sided fits within this x the best one's residual fit equally well
@@ -58,7 +60,7 @@ class NormalConfig:
                      "astray_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"normals.{name} = {getattr(self, name)}; expected > 0")
-        for name in ("edge_confidence", "low_confidence"):
+        for name in ("edge_confidence", "low_confidence", "noise_quantile"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"normals.{name} = {getattr(self, name)}; expected 0..1")
 
@@ -71,7 +73,7 @@ class SurfaceNormals:
     confidence: np.ndarray   # [R, C] float64 in [0, 1], 0 where no normal
     centred: np.ndarray      # [R, C] bool: the centred fit was kept (a smooth neighbourhood)
     scale: np.ndarray        # [R, C] int64 half-width of the chosen window, 0 where none
-    noise: float             # the residual taken for noise (m): median of the 5x5 centred quadric fits
+    noise: float             # the residual taken for noise (m): noise_quantile of the 5x5 centred quadric fits
 
 # The 9 candidates over the cells of a window (rows: di < 0, = 0, > 0; columns: dj < 0, = 0, > 0): the centred
 # window, the 4 halves, the 4 quadrants. Every candidate holds the centre cell (1, 1).
@@ -306,12 +308,18 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
                      -q_vec, q_vec)
     vec[:, 0], score[:, 0], ok[:, 0] = q_vec, q_score, q_ok
     first = q_score[min(1, len(cfg.scales) - 1)][valid & q_ok[min(1, len(cfg.scales) - 1)]]
-    noise = float(np.median(first)) if first.size else 0.0
+    noise = float(np.quantile(first, cfg.noise_quantile)) if first.size else 0.0
     floor = cfg.noise_sigmas * noise
     # the smooth test weighs only one-sided fits with >= TEST_DOF degrees of freedom: with fewer, a low residual is
     # chance as often as not (4 points on a curved surface are nearly coplanar)
     best_one = np.where(count[:, 1:] - 3 >= TEST_DOF, score[:, 1:], np.inf).min(axis=1)     # [S, R, C]
-    centred_ok = ok[:, 0] & (score[:, 0] <= np.maximum(floor, cfg.smooth_ratio * best_one))
+    smooth = score[:, 0] <= np.maximum(floor, cfg.smooth_ratio * best_one)
+    centred_ok = ok[:, 0] & smooth
+    # the smallest window's quadric fits any three values along a row or a column exactly (a crease along the
+    # grid's rows or columns leaves it no residual): it stands only where the next scale's quadric, if it has
+    # one, passes the test as well
+    if len(cfg.scales) > 1:
+        centred_ok[0] &= ~ok[1, 0] | smooth[1]
     # a larger window only while its residual stays that of the smaller one (noise averages out; curvature grows
     # the residual as k^2 and would bias the normal)
     centred_ok[1:] &= score[1:, 0] <= cfg.grow_ratio * np.maximum(score[:-1, 0], noise)
@@ -334,13 +342,27 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     chosen_score = score[s_idx, c_idx, ii, jj]
     found = valid & np.isfinite(chosen_score)
     normal = np.where(found[..., None], normal, np.nan)
+    # a one-sided choice becomes the count-weighted mean of the one-sided fits of its scale that fit as well and
+    # agree with it within agree_deg: a one-sided plane belongs to its window's centroid, off the pixel (on a
+    # groove turned on a lathe a two-column half is half a column off in azimuth); its mirror image fits as well
+    # where no crease runs between them, and the mean of the two is centred
+    normal_choice = normal
+    s_vec = vec[s_idx, 1:, ii, jj]                                              # [R, C, 8, 3]
+    with np.errstate(invalid="ignore"):
+        agree = (np.einsum("rck,rcmk->rcm", np.nan_to_num(normal), np.nan_to_num(s_vec))
+                 > np.cos(np.radians(cfg.agree_deg)))
+    alike = good[s_idx, :, ii, jj] & agree & (n_centred == 0)[..., None]
+    weight = np.where(alike, count[s_idx, 1:, ii, jj], 0.0)
+    mean = np.einsum("rcm,rcmk->rck", weight, np.nan_to_num(s_vec))
+    size = np.linalg.norm(mean, axis=-1, keepdims=True)
+    normal = np.where((weight.sum(-1) > 0)[..., None] & (size > 0), mean / np.where(size > 0, size, 1.0), normal)
     # confidence: the chosen fit's excess residual over the noise against its window's extent, and the largest
     # angle to the other candidates of its scale that fit as well as it does
     excess = np.maximum(chosen_score - floor, 0.0) / np.maximum(cfg.flatness * extent[s_idx, c_idx, ii, jj], 1e-300)
     same = score[s_idx, :, ii, jj]                                             # [R, C, 9]
     rival = np.isfinite(same) & (same <= np.maximum(floor, cfg.accept_ratio * chosen_score)[..., None])
     rival &= (n_centred == 0)[..., None]        # a kept centred fit: every window agreed with it
-    cosang = np.einsum("rck,rcmk->rcm", np.nan_to_num(normal), np.nan_to_num(vec[s_idx, :, ii, jj]))
+    cosang = np.einsum("rck,rcmk->rcm", np.nan_to_num(normal_choice), np.nan_to_num(vec[s_idx, :, ii, jj]))
     angle = np.degrees(np.arccos(np.clip(np.where(rival, cosang, 1.0), -1.0, 1.0))).max(axis=-1)
     fit_conf = np.exp(-(excess**2))
     conf = fit_conf * np.exp(-((angle / cfg.agree_deg) ** 2))

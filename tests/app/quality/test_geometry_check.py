@@ -39,25 +39,27 @@ def test_normal_error_is_the_angle_in_degrees():
 
 
 def test_sphere_direct_model_at_truth_matches_the_direct_render_at_most_lit_pixels():
-    # measured at 128x128 with today's grid normals: 90.2 % within 0.5 %, 95.1 % within 2 %, median 0.017 %;
-    # the misses are the rows next to the poles' depth edges, where the grid normals tilt by 0.2-2.5 degrees
+    # measured at 128x128 with the crease-aware normals: 100 % within 0.5 % (with the grid's vertex normals 90.2 %:
+    # the rows next to the poles' depth edges, where those normals tilted by 0.2-2.5 degrees)
     c = check_scene("sphere", RIG)
     assert c.lit > 40_000 and c.lit_without_point < 0.01 * c.lit
-    assert c.within["0.5%"] >= 0.89 and c.within["2%"] >= 0.94
+    assert c.within["0.5%"] >= 0.999 and c.within["2%"] >= 0.999
     assert c.rel_median < 5e-4
     assert c.normal_error_deg["median"] < 0.02
 
 
 def test_flat_faces_of_vfold_are_exact_and_the_misses_are_few():
-    # measured at 128x128: 95.8 % within 0.5 % (the misses: the fold line and the block's edges), median 0
+    # measured at 128x128: 98.96 % within 0.5 % (95.8 % with the grid's vertex normals; the misses left: the pixels
+    # whose hit lies on the block's right-angled corner lines, which fit both faces), median 0
     c = check_scene("vfold", RIG)
     assert c.rel_median < 1e-9 and c.normal_error_deg["median"] < 1e-6
-    assert c.within["0.5%"] >= 0.955
+    assert c.within["0.5%"] >= 0.989
 
 
-@pytest.mark.parametrize("name,bound", [("vgroove", 0.90), ("facets", 0.57), ("grooves", 0.79)])
+@pytest.mark.parametrize("name,bound", [("vgroove", 0.998), ("facets", 0.959), ("grooves", 0.862)])
 def test_creased_scenes_report_their_share_and_worst_pixels(name, bound):
-    # bound: the share within 0.5 % measured at 128x128 with today's grid normals (90.4, 57.4, 79.2 %), rounded down
+    # bound: the share within 0.5 % measured at 128x128 with the crease-aware normals (99.89, 95.91, 86.29 %; with
+    # the grid's vertex normals 90.4, 57.4, 79.2 %), rounded down
     c = check_scene(name, RIG)
     assert c.lit > 10_000
     shares = [c.within[f"{100 * t:g}%"] for t in TOLERANCES]

@@ -94,7 +94,11 @@ def test_direct_light_rerendered_by_mitsuba_is_refscans_eq1_on_the_same_mesh_at_
     prep = prepared_for(duck, [HELD_OUT])
     px = prep.obs.pixels
     ref = render_direct(prep.obs, *at_points(prep, maps))[0]
-    lit = ref.sum(-1) > 0
+    # lit, at angles the methods use (cos_d, cos_v >= [local] cos_min): at grazing light beside a depth edge
+    # Mitsuba also tests the light against the triangle's geometric side, which the crease-aware normal can be
+    # tilted from (2 pixels of 462 at cos_d 0.035 and 0.001), where eq. 1 follows the shading normal alone
+    cos_min = load_estimation_config().local.cos_min
+    lit = (ref.sum(-1) > 0) & (prep.obs.cos_d[0] >= cos_min) & (prep.obs.cos_v >= cos_min)
     seen = stats.hit.reshape(-1)[px] & lit
     got = stats.mean[0].reshape(-1, 3)[px]
     rel = np.abs(got - ref).sum(-1)[seen] / ref.sum(-1)[seen]

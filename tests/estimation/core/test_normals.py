@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from estimation.core.normals import NormalConfig, crease_normals, depth_edge_pixels
+from estimation.core.normals import NormalConfig, axis_pixels, crease_normals, depth_edge_pixels
 from estimation.core.rig import RigConfig, pixel_to_xyz, view_vectors
 from estimation.core.surface import valid_range
 
@@ -112,8 +112,9 @@ def test_spikes_holes_and_a_ridge_give_finite_normals_flagged_where_unsure():
     assert (sn.confidence[5:35, 22] < low).all()
 
 
-def test_a_cap_near_the_axis_gets_the_fallback_normal_unsure():
-    # every column of the top rows hits the same few points near the axis: the windows are thin strips
+def test_a_cap_near_the_axis_gets_its_true_normal_or_the_fallback_unsure():
+    # every column of the top rows hits the same few points near the axis: the windows are thin strips; a cone
+    # r = 2 (0.25 - z), whose outward normal is (1, 0, 2) / sqrt(5) in each column's plane
     rig = RigConfig(n_rows=32, n_cols=32)
     z = (np.arange(32) + 0.5) * 0.3 / 32
     r = np.repeat(np.clip((0.25 - z) * 2, 1e-4, 0.1)[:, None], 32, axis=1)
@@ -123,5 +124,10 @@ def test_a_cap_near_the_axis_gets_the_fallback_normal_unsure():
     valid = np.isfinite(r)
     sn = crease_normals(pts, view_vectors(rig), depth_edge_pixels(r, valid, rig.depth_jump), fallback=fallback)
     assert np.isfinite(sn.normals[valid]).all()
-    used = (sn.normals[..., 2] == 1.0) & valid
-    assert used.any() and (sn.confidence[used] == 0).all()
+    axis = axis_pixels(np.where(valid[..., None], pts, np.nan)) & valid
+    phi = np.arctan2(pts[..., 1], pts[..., 0])
+    true = np.stack([np.cos(phi), np.sin(phi), np.full_like(phi, 2.0)], -1) / np.sqrt(5)
+    err = np.degrees(np.arccos(np.clip(np.einsum("...k,...k", sn.normals, true), -1, 1)))
+    used = (sn.normals[..., 2] == 1.0) & (sn.confidence == 0)
+    assert axis.sum() >= 16
+    assert ((err[axis] < 1.0) | used[axis]).all()      # measured: every axis pixel within 0.7 degrees
