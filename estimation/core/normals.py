@@ -317,9 +317,15 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
     centred_ok = ok[:, 0] & smooth
     # the smallest window's quadric fits any three values along a row or a column exactly (a crease along the
     # grid's rows or columns leaves it no residual): it stands only where the next scale's quadric, if it has
-    # one, passes the test as well
+    # one, passes the test as well, unless the pixel is beside a depth edge and no one-sided plane fits it within
+    # the noise (a thin smooth part, whose larger windows take in the surface beyond)
     if len(cfg.scales) > 1:
-        centred_ok[0] &= ~ok[1, 0] | smooth[1]
+        reach = cfg.scales[0]
+        near_edge = functools.reduce(np.logical_or, [shifted(edge[..., None].astype(float), di, dj)[..., 0] > 0
+                                                     for di in range(-reach, reach + 1)
+                                                     for dj in range(-reach, reach + 1)])
+        # (beside a silhouette of a faceted object some one-sided plane fits within the noise: no exception there)
+        centred_ok[0] &= ~ok[1, 0] | smooth[1] | (near_edge & (score[0, 1:].min(axis=0) > floor))
     # a larger window only while its residual stays that of the smaller one (noise averages out; curvature grows
     # the residual as k^2 and would bias the normal)
     centred_ok[1:] &= score[1:, 0] <= cfg.grow_ratio * np.maximum(score[:-1, 0], noise)

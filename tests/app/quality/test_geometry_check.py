@@ -56,9 +56,9 @@ def test_flat_faces_of_vfold_are_exact_and_the_misses_are_few():
     assert c.within["0.5%"] >= 0.989
 
 
-@pytest.mark.parametrize("name,bound", [("vgroove", 0.998), ("facets", 0.959), ("grooves", 0.862)])
+@pytest.mark.parametrize("name,bound", [("vgroove", 0.998), ("facets", 0.958), ("grooves", 0.862)])
 def test_creased_scenes_report_their_share_and_worst_pixels(name, bound):
-    # bound: the share within 0.5 % measured at 128x128 with the crease-aware normals (99.89, 95.91, 86.29 %; with
+    # bound: the share within 0.5 % measured at 128x128 with the crease-aware normals (99.89, 95.89, 86.29 %; with
     # the grid's vertex normals 90.4, 57.4, 79.2 %), rounded down
     c = check_scene(name, RIG)
     assert c.lit > 10_000
