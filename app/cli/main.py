@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -126,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "range-derived surface against the simulator's direct render, every scene (docs/simulator.md)")
     p.add_argument("--geometry-size", type=int, default=geometry_check.GEOMETRY_SIZE,
                    help=f"rows and columns of the --geometry scans (default {geometry_check.GEOMETRY_SIZE})")
+    p.add_argument("--geometry-range-noise", type=float, default=0.0, metavar="SD",
+                   help="Gaussian range noise (m) along each ray of the --geometry scans (default 0)")
     p.add_argument("--crosscheck", action="store_true",
                    help="refscan's renderer against Mitsuba 3's on every built-in scene (range, direct, GI) and their "
                         "speed side by side (needs the extra refscan[mitsuba]; docs/simulator.md)")
@@ -313,6 +316,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
         if a.geometry_size < MIN_COLS:
             raise UsageError(f"--geometry-size {a.geometry_size} is invalid; expected an integer >= {MIN_COLS}")
         check_fits(rig_for(None).with_size(a.geometry_size, a.geometry_size))
+        if not math.isfinite(a.geometry_range_noise) or a.geometry_range_noise < 0:
+            raise UsageError(f"--geometry-range-noise {a.geometry_range_noise} is invalid; expected metres >= 0")
     every = not (a.sim or a.plan or a.estimate or a.acquire or a.sweep or a.geometry or a.crosscheck)
     result: dict = {"machine": bench.machine()}
     parts = [
@@ -323,7 +328,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
                                                               photons=parse_photon_settings(a.photons)),
          bench.format_estimate),
         ("acquire", a.acquire, lambda: bench_acquire.bench_acquire(repeat=a.repeat), bench_acquire.format_acquire),
-        ("geometry", a.geometry, lambda: geometry_check.bench_geometry(rig_for(None), size=a.geometry_size),
+        ("geometry", a.geometry, lambda: geometry_check.bench_geometry(rig_for(None), size=a.geometry_size,
+                                                                    range_noise_sd=a.geometry_range_noise),
          geometry_check.format_geometry),
         ("sweep", a.sweep, lambda: sweep.run_sweep(a.sweep, rig_for(None), size=min(a.size, 128), plot=a.plot),
          sweep.format_sweep),

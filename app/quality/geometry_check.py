@@ -17,7 +17,7 @@ from estimation.core.rerender import render_direct
 from estimation.core.rig import RigConfig
 from sim.render import Renderer, RenderSettings
 from sim.scenes import SCENE_NAMES, get_scene
-from sim.sensor import expose
+from sim.sensor import expose, range_noise
 
 # The issue's figures are at 128x128; four lamps spread over the lamp grid (bottom centre, centre, the -e_t
 # corner of the upper row, top centre) light every side of a surface point that faces the camera.
@@ -25,6 +25,7 @@ GEOMETRY_SIZE = 128
 GEOMETRY_LAMPS = (5, 29, 47, 54)
 TOLERANCES = (0.005, 0.01, 0.02)   # relative errors whose shares are reported (0.5 %, 1 %, 2 %)
 WORST = 8                          # worst (lamp, pixel) pairs listed
+RANGE_NOISE_SEED = 1               # the seed of the range noise (--geometry-range-noise)
 
 
 @dataclass(frozen=True)
@@ -83,12 +84,15 @@ def _angle_stats(ang: np.ndarray) -> dict[str, float]:
             for k, q in (("median", 50), ("p90", 90), ("p99", 99), ("max", 100))}
 
 
-def _session_of(renderer: Renderer, path: Path, lamps: Sequence[int]) -> tuple[Session, np.ndarray]:
-    """A session of the scene as `refscan simulate` writes it (float32 range, truth) with the noise-free direct
-    renders as its captures; returns it and the renders' radiance [P, R*C, 3]."""
+def _session_of(renderer: Renderer, path: Path, lamps: Sequence[int], noise_sd: float = 0.0
+                ) -> tuple[Session, np.ndarray]:
+    """A session of the scene as `refscan simulate` writes it (float32 range with noise_sd metres of Gaussian range
+    noise, seed RANGE_NOISE_SEED; truth) with the noise-free direct renders as its captures; returns it and the
+    renders' radiance [P, R*C, 3]."""
     rig = renderer.rig
     session = Session.create(path, rig, renderer.scene.name, scene=renderer.scene.name, seed=0)
-    session.write_range(renderer.range_image().astype(np.float32))
+    rng = np.random.default_rng(RANGE_NOISE_SEED) if noise_sd > 0 else None
+    session.write_range(range_noise(renderer.range_image(), noise_sd, rng))
     session.write_truth(*renderer.truth())
     session.set_plan(list(lamps))
     radiance = []
@@ -107,15 +111,16 @@ def _model_at_truth(prep: Prepared, renderer: Renderer) -> np.ndarray:
     return render_direct(prep.obs, rho_d.reshape(n, 3)[px], rho_s.reshape(n, 3)[px], sigma.reshape(n)[px])
 
 
-def check_scene(name: str, rig: RigConfig, *, lamps: Sequence[int] = GEOMETRY_LAMPS, worst: int = WORST
-                ) -> GeometryCheck:
-    """Simulate the scene on `rig`, prepare it as the methods do (app/methods/prepared.py) and compare the direct
-    model at truth with the simulator's direct render (bounces 0, no sensor noise) at every lit (lamp, pixel)."""
+def check_scene(name: str, rig: RigConfig, *, lamps: Sequence[int] = GEOMETRY_LAMPS, worst: int = WORST,
+                range_noise_sd: float = 0.0) -> GeometryCheck:
+    """Simulate the scene on `rig` (range_noise_sd metres of Gaussian noise on its range scan), prepare it as the
+    methods do (app/methods/prepared.py) and compare the direct model at truth with the simulator's direct render
+    (bounces 0, no sensor noise, the exact surface) at every lit (lamp, pixel)."""
     t0 = time.perf_counter()
     renderer = Renderer(get_scene(name), rig)
     lamps = tuple(int(p) for p in lamps)
     with tempfile.TemporaryDirectory(prefix="refscan-geometry-") as tmp:
-        session, radiance = _session_of(renderer, Path(tmp) / "session", lamps)
+        session, radiance = _session_of(renderer, Path(tmp) / "session", lamps, range_noise_sd)
         prep = prepare(session, prune=True, lamps=list(lamps))
     rows = [lamps.index(int(p)) for p in prep.obs.lamps]
     sim_all = radiance[rows]                                   # [P, R*C, 3]
@@ -148,18 +153,22 @@ def check_scene(name: str, rig: RigConfig, *, lamps: Sequence[int] = GEOMETRY_LA
 
 
 def bench_geometry(rig: RigConfig, scenes: Sequence[str] | None = None, size: int = GEOMETRY_SIZE,
-                   lamps: Sequence[int] = GEOMETRY_LAMPS) -> dict:
-    """The direct-model check on each scene (default every built-in scene) at size x size."""
+                   lamps: Sequence[int] = GEOMETRY_LAMPS, range_noise_sd: float = 0.0) -> dict:
+    """The direct-model check on each scene (default every built-in scene) at size x size, with range_noise_sd
+    metres of range noise."""
     rig = rig.with_size(size, size)
     return {"size": f"{size}x{size}", "lamps": list(lamps), "tolerances": [_tolerance_key(t) for t in TOLERANCES],
-            "scenes": {name: check_scene(name, rig, lamps=lamps).to_json() for name in scenes or SCENE_NAMES}}
+            "range_noise": float(range_noise_sd),
+            "scenes": {name: check_scene(name, rig, lamps=lamps, range_noise_sd=range_noise_sd).to_json()
+                       for name in scenes or SCENE_NAMES}}
 
 
 def format_geometry(result: dict) -> str:
     """A table per scene: shares within each tolerance, error percentiles, normal errors, the worst pixels."""
     keys = result["tolerances"]
+    noise = result.get("range_noise", 0.0)
     lines = [f"direct model at truth on refscan's surface vs the simulator's direct render, {result['size']}, "
-             f"lamps {','.join(map(str, result['lamps']))}",
+             f"lamps {','.join(map(str, result['lamps']))}" + (f", range noise {1e3 * noise:g} mm" if noise else ""),
              f"  {'scene':<13} {'lit':>7} " + " ".join(f"{'<=' + k:>7}" for k in keys)
              + f" {'median':>8} {'p90':>8} {'max':>7}  normal err deg (median/p90/p99)"]
     for name, r in result["scenes"].items():

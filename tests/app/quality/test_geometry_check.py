@@ -49,11 +49,11 @@ def test_sphere_direct_model_at_truth_matches_the_direct_render_at_most_lit_pixe
 
 
 def test_flat_faces_of_vfold_are_exact_and_the_misses_are_few():
-    # measured at 128x128: 98.96 % within 0.5 % (95.8 % with the grid's vertex normals; the misses left: the pixels
+    # measured at 128x128: 99.10 % within 0.5 % (95.8 % with the grid's vertex normals; the misses left: the pixels
     # whose hit lies on the block's right-angled corner lines, which fit both faces), median 0
     c = check_scene("vfold", RIG)
     assert c.rel_median < 1e-9 and c.normal_error_deg["median"] < 1e-6
-    assert c.within["0.5%"] >= 0.989
+    assert c.within["0.5%"] >= 0.99
 
 
 @pytest.mark.parametrize("name,bound", [("vgroove", 0.998), ("facets", 0.958), ("grooves", 0.862)])
@@ -86,3 +86,23 @@ def test_bench_geometry_cli_checks_every_scene(capsys):
     out = json.loads(capsys.readouterr().out)
     assert set(out) == {"machine", "geometry", "peak_rss_mb"}
     assert list(out["geometry"]["scenes"]) == list(SCENE_NAMES)
+
+
+def test_range_noise_moves_the_surface_and_the_direct_model_stays_near_the_noise_free_one_on_flat_faces():
+    # issue 21 asks >= 95 % within 2 % under 0.2 mm of range noise; measured on vfold at 128x128: 91.0 % (not met,
+    # docs/simulator.md; the normals' median error 0.34 degrees, about what a 7x7 window averages)
+    c = check_scene("vfold", RIG, range_noise_sd=2e-4)
+    exact = check_scene("vfold", RIG)
+    assert c.normal_error_deg["median"] > exact.normal_error_deg["median"] + 0.05     # the noise is there
+    assert c.within["2%"] >= 0.90 and c.normal_error_interior_deg["median"] < 0.4
+
+
+def test_bench_geometry_records_its_range_noise():
+    res = bench_geometry(RigConfig(), scenes=("sphere",), size=32, range_noise_sd=1e-4)
+    assert res["range_noise"] == 1e-4 and "range noise 0.1 mm" in format_geometry(res)
+
+
+def test_a_negative_geometry_range_noise_is_refused_with_one_line(capsys):
+    assert main(["bench", "--geometry", "--geometry-range-noise", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--geometry-range-noise -1.0 is invalid" in err
