@@ -13,8 +13,6 @@ keeps the centred (unbiased) fit.
 from __future__ import annotations
 
 import functools
-import math
-import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,14 +83,6 @@ _CANDIDATES = (
     ((0, 1), (0, 1, 2)), ((1, 2), (0, 1, 2)), ((0, 1, 2), (0, 1)), ((0, 1, 2), (1, 2)),
     ((0, 1), (0, 1)), ((0, 1), (1, 2)), ((1, 2), (0, 1)), ((1, 2), (1, 2)),
 )
-
-
-def _chi_median_ratio(quantile: float, dof: int = 19) -> float:
-    """sqrt(median / quantile) of chi^2 with dof degrees of freedom (Wilson-Hilferty, 0.1 % accurate here)."""
-    def chi2_quantile(q: float) -> float:
-        z = statistics.NormalDist().inv_cdf(q)
-        return dof * (1 - 2 / (9 * dof) + z * math.sqrt(2 / (9 * dof))) ** 3
-    return math.sqrt(chi2_quantile(0.5) / chi2_quantile(quantile))
 
 
 def shifted(points: np.ndarray, di: int, dj: int) -> np.ndarray:
@@ -318,9 +308,7 @@ def crease_normals(points: np.ndarray, toward: np.ndarray, edge: np.ndarray, *,
                      -q_vec, q_vec)
     vec[:, 0], score[:, 0], ok[:, 0] = q_vec, q_score, q_ok
     first = q_score[min(1, len(cfg.scales) - 1)][valid & q_ok[min(1, len(cfg.scales) - 1)]]
-    # the quantile scaled to the median that pure noise would give (the 5x5 quadric's residual over 19 degrees of
-    # freedom: sqrt(chi^2_19 median / chi^2_19 10 % quantile) = 1.2546 at the default quantile)
-    noise = float(np.quantile(first, cfg.noise_quantile)) * _chi_median_ratio(cfg.noise_quantile) if first.size else 0.0
+    noise = float(np.quantile(first, cfg.noise_quantile)) if first.size else 0.0
     floor = cfg.noise_sigmas * noise
     # the smooth test weighs only one-sided fits with >= TEST_DOF degrees of freedom: with fewer, a low residual is
     # chance as often as not (4 points on a curved surface are nearly coplanar)
