@@ -49,7 +49,8 @@ from estimation.planning.planner import PlannerConfig
 from sim.scenes import SCENE_NAMES
 
 __all__ = [
-    "ESTIMATED", "NOTE_LOW_NORMAL_CONFIDENCE", "NOTE_NAMES", "STATE_NAMES", "diffuse_state", "overall_state", "specular_state",
+    "ESTIMATED", "NOTE_LOW_NORMAL_CONFIDENCE", "NOTE_NAMES", "STATE_NAMES", "diffuse_state", "overall_state",
+    "specular_state",
     "EXPORT_FORMATS", "ExportResult", "export",
     "EstimationConfig", "EstimationEvent", "LocalConfig", "LocalResult", "MethodReport", "MethodResult",
     "PlanOutcome", "PlannerConfig", "SCENE_NAMES", "SensorConfig", "Session", "SessionError", "estimate",
