@@ -129,8 +129,10 @@ def _state_bar(fig: Figure, ax, im) -> None:
 def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, rig: RigConfig, method: str,
                 readout: Callable[[int, int], str] | None = None) -> None:
     """rho_d as RGB; rho_s and sigma with colour bars clipped at a robust percentile (the clip shown); the flags'
-    overall state per pixel. readout(row, col) is the text a pointer over any map shows (the toolbar's read-out)."""
-    axes = fig.subplots(2, 2)
+    overall state per pixel; the normal confidence (params.exr's normal_confidence) as a fifth panel where the
+    result has it. readout(row, col) is the text a pointer over any map shows (the toolbar's read-out)."""
+    conf = params.get("normal_confidence")
+    axes = fig.subplots(2, 2) if conf is None else fig.subplots(2, 3)
     no_surface = overall_state(flags) == 0
     rho_d = np.clip(np.nan_to_num(params["rho_d"], nan=0.93), 0, 1)
     rho_d[no_surface] = 0.93
@@ -146,6 +148,13 @@ def draw_params(fig: Figure, params: dict[str, np.ndarray], flags: np.ndarray, r
                            norm=norm, interpolation="nearest")
     _image_axes(axes[1, 1], rig, "flags: how each pixel was determined")
     _state_bar(fig, axes[1, 1], im)
+    if conf is not None:
+        shown = np.where(no_surface, np.nan, conf)
+        im = axes[0, 2].imshow(shown, origin="lower", extent=_extent(rig), aspect="auto", cmap=_cmap("viridis"),
+                               vmin=0, vmax=1, interpolation="nearest")
+        _image_axes(axes[0, 2], rig, "normal confidence (range scan)")
+        fig.colorbar(im, ax=axes[0, 2], label="confidence 0..1")
+        axes[1, 2].axis("off")
     _set_readout(fig, rig, readout)
     fig.tight_layout()
 
