@@ -45,7 +45,7 @@ class LocalConfigError(EstimationConfigError):
 class LocalConfig:
     """Knobs of method I ([local] in configs/estimation.toml)."""
 
-    variant: str = "paper"           # "paper" (eqs. 5-7) or "robust" (joint weighted fit)
+    variant: str = "robust"          # "robust" (joint weighted fit, the default) or "paper" (eqs. 5-7)
     cos_min: float = 0.05            # observations with cos(theta_d) or cos(theta_v) below this are unused
     min_dtheta2_deg2: float = 4.0    # eq. 7 needs |theta_r2^2 - theta_r1^2| >= this (deg^2), else ill-conditioned
     noise_k: float = 3.0             # a specular residual below noise_k sensor sd counts as no signal
@@ -62,6 +62,8 @@ class LocalConfig:
     sigma_default: float = 0.1       # sigma written where no specular lobe was detected (rho_s = 0 there)
     detect_theta_deg: float = 5.0    # "no lobe" (rho_s = 0) is concluded only from an observation this close
                                      # to the mirror direction; farther, an undetected lobe is not estimable
+    materials: int = 8               # robust: a lobe that no neighbour gives is its material's: the median lobe
+                                     # of the measured points of the same of this many albedo clusters
 
     def __post_init__(self) -> None:
         checks = [
@@ -80,6 +82,7 @@ class LocalConfig:
             (self.window >= 1 and self.window % 2 == 1, "window", "an odd integer >= 1"),
             (self.sigma_default > 0, "sigma_default", "> 0"),
             (0 < self.detect_theta_deg < 90, "detect_theta_deg", "in (0, 90)"),
+            (isinstance(self.materials, int) and self.materials >= 1, "materials", "an integer >= 1"),
         ]
         check_values(self, "local", checks, LocalConfigError)
 
@@ -390,6 +393,29 @@ def _lobe_sd(sigma: np.ndarray, rho_s: np.ndarray, a: np.ndarray, th: np.ndarray
         return np.where(np.isfinite(v) & (v >= 0), np.sqrt(np.abs(v)), np.inf)
 
     return sd(cov[:, 2, 2]), sd(cov[:, 1, 1]), sd(cov[:, 0, 0])
+
+
+def diffuse_given_lobe(obs: Observations, images: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
+                       rho_s: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rho_d [N, 3] (>= 0) from each point's own usable observations with its lobe (rho_s [N, 3], sigma [N]) held
+    fixed: eq. 1's weighted least squares in rho_d alone; also the reduced chi^2 [N] (inf without a degree of
+    freedom) and the usable observations [N]. Where a point cannot measure its lobe, a lobe from elsewhere still
+    lets its own observations give its albedo."""
+    radiance = to_radiance(images, sensor)
+    usable = usable_observations(obs, images, sensor, cfg.cos_min)
+    radiance = np.where(usable[..., None], radiance, 0.0)
+    fx = _fixed_terms(obs, radiance, usable, sensor)
+    g = np.exp(-0.5 * fx.th2 / np.maximum(sigma, 1e-12)[None] ** 2) / fx.cv[None]        # [P, N]
+    y = np.where(usable[..., None], fx.wy / np.where(fx.w > 0, fx.w, 1.0)[..., None], 0.0)
+    rest = y - g[..., None] * rho_s[None]                                                # [P, N, 3] per unit E
+    b1 = np.einsum("pn,pnc->nc", fx.w * fx.a, rest)
+    a11 = fx.a11[:, None]
+    kd = np.maximum(b1, 0.0) / np.where(a11 > 0, a11, 1.0)
+    chi2 = np.sum(fx.w[..., None] * (rest - fx.a[..., None] * kd[None]) ** 2, axis=(0, 2))
+    n_obs = usable.sum(axis=0)
+    dof = 3 * n_obs - 3
+    reduced = np.where(dof > 0, chi2 / np.maximum(dof, 1), np.inf)
+    return np.pi * kd, reduced, n_obs
 
 
 def estimate_local(

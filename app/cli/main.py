@@ -19,7 +19,7 @@ from app.cli import scan as scan_cli
 from app.cli.progress import ProgressBar, event_lines
 from app.configs import rig_for
 from app.image_size import check_fits, check_side
-from app.methods.method_report import ImageError, MethodReport
+from app.methods.method_report import Coverage, ImageError, MethodReport
 from app.methods.pipeline import METHODS, estimate_session, load_estimation_config, parse_methods, with_variant
 from app.quality import bench, bench_acquire, crosscheck, geometry_check, sweep
 from app.quality.report import format_outcome, write_report
@@ -191,7 +191,7 @@ def cmd_info(a: argparse.Namespace) -> int:
 def format_reports(reports: dict[str, MethodReport]) -> str:
     """The error/time table of the methods run (Table 3 style image error, truth errors where known)."""
     head = (f"{'method':<10} {'wall s':>8} {'img mean':>9} {'img var':>9} {'rel RMSE':>9} "
-            f"{'rho_d err':>9} {'rho_s err':>9} {'sigma err':>9} {'estimated':>9}")
+            f"{'rho_d err':>9} {'rho_s err':>9} {'sigma err':>9} {'estimated':>9} {'rho_d own':>9} {'lobe own':>9}")
     lines = [head, "-" * len(head)]
 
     def pct(x: float | None) -> str:
@@ -200,15 +200,28 @@ def format_reports(reports: dict[str, MethodReport]) -> str:
     def num(x: float | None) -> str:
         return f"{x:9.3f}" if x is not None else f"{'-':>9}"
 
+    def own(c: Coverage | None) -> float | None:
+        return None if c is None else c.estimated
+
     for name, r in reports.items():
         img = r.image_error or ImageError(None, None, None)     # None: no usable pixel to re-render
         rel = [r.truth_rel(k) for k in ("rho_d", "rho_s", "sigma")]
         lines.append(f"{name:<10} {r.wall_s['total']:8.2f} {num(img.mean)} {num(img.variance)} "
                      f"{pct(img.relative_rmse)} {pct(rel[0])} {pct(rel[1])} {pct(rel[2])} "
-                     f"{pct(r.coverage.estimated)}")
+                     f"{pct(r.coverage.estimated)} {pct(own(r.diffuse_coverage))} {pct(own(r.specular_coverage))}")
+    floors = {name: r.floors for name, r in reports.items() if r.floors is not None}
+    if floors:
+        lines += ["", "floors: what a perfect estimate scores",
+                  f"{'method':<10} {'truth img':>9} {'truth RMSE':>10} {'noise img':>9} {'noise RMSE':>10}"]
+        for name, f in floors.items():
+            t, n = f.truth or ImageError(None, None, None), f.noise or ImageError(None, None, None)
+            lines.append(f"{name:<10} {num(t.mean)} {pct(t.relative_rmse):>10} {num(n.mean)} "
+                         f"{pct(n.relative_rmse):>10}")
     lines.append("img mean/var: |captured - re-rendered| summed over RGB, 0-255 = each capture's 99.9th percentile;"
                  " re-rendered by each method's own forward model; parameter errors: mean relative, over estimated "
-                 "pixels")
+                 "pixels; estimated: both states from the pixel's own observations, rho_d own / lobe own: the diffuse"
+                 " / specular state alone; floors: truth.exr through the method's own forward model, and the sensor "
+                 "noise alone (what a perfect estimate would score)")
     table = reports["photon"].extra.get("table3") if "photon" in reports else None
     if table:
         lines += ["", "Table 3 as the paper: every method's estimate rendered with all interreflections by method "

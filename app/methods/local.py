@@ -7,10 +7,12 @@ import time
 import numpy as np
 
 from app.methods.events import Emitter, silent
-from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, fill_function
+from app.methods.prepared import MethodOutput, OwnRhoD, Prepared, at_points, fill_and_flag, fill_function
 from app.methods.savings import specular_fit_seconds
+from estimation.core.observe import select_points
 from estimation.core.rerender import render_direct
-from estimation.local import LocalConfig, estimate_local
+from estimation.core.states import NOTE_MISFIT
+from estimation.local import RHO_D_SLACK, LocalConfig, diffuse_given_lobe, estimate_local
 
 
 def run_local(prep: Prepared, cfg: LocalConfig, events: Emitter | None = None) -> MethodOutput:
@@ -37,7 +39,9 @@ def run_local(prep: Prepared, cfg: LocalConfig, events: Emitter | None = None) -
     events.check()
     t0 = time.perf_counter()
     maps, flags = fill_and_flag(prep, res.rho_d, res.rho_s, res.sigma, res.diffuse_state, res.specular_state,
-                                res.notes, cfg.window, cfg.sigma_default)
+                                res.notes, cfg.window, cfg.sigma_default,
+                                own_rho_d=None if cfg.variant == "paper" else own_rho_d_function(prep, cfg),
+                                materials=None if cfg.variant == "paper" else cfg.materials)
     wall["fill"] = time.perf_counter() - t0
     events.check()
     t0 = time.perf_counter()
@@ -58,3 +62,19 @@ def specular_points(prep: Prepared, cfg: LocalConfig) -> np.ndarray | None:
     points = (a.specular_measurable(min_tboth=2) if cfg.variant == "paper"
               else a.specular_measurable(min_tboth=1, use_signal=True))
     return None if points.any() else points
+
+
+def own_rho_d_function(prep: Prepared, cfg: LocalConfig) -> OwnRhoD:
+    """Method I's rho_d of given points from their own observations with a lobe held fixed (diffuse_given_lobe),
+    wherever a point has a usable observation; flagged NOTE_MISFIT where the fit leaves a reduced chi^2 above
+    max_reduced_chi2 or an albedo above 1 (RIG.md: light the direct model cannot explain, as the joint fit
+    flags it)."""
+    sensor = prep.session.rig.sensor
+
+    def own(points: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sub = select_points(prep.obs, points)
+        rho_d, reduced, n_obs = diffuse_given_lobe(sub, prep.images[:, points], sensor, cfg, rho_s, sigma)
+        misfit = (np.isfinite(reduced) & (reduced > cfg.max_reduced_chi2)) | (rho_d.max(axis=1) > 1.0 + RHO_D_SLACK)
+        return rho_d, n_obs >= 1, np.where(misfit, NOTE_MISFIT, 0)
+    return own
+

@@ -16,8 +16,8 @@ CHANNELS = ("R", "G", "B")
 COVERAGE_STATES = ("estimated", "window_filled", "column_interpolated", "not_estimable")
 # The common keys in the order report.json has them; the method's own fields go before image_error.
 COMMON_KEYS = ("method", "session", "size", "lamps", "wall_s", "shadow_rays", "pruned", "full_path",
-               "dropped_lamps", "skipped", "coverage")
-ERROR_KEYS = ("image_error", "truth_error")
+               "dropped_lamps", "skipped", "coverage", "diffuse_coverage", "specular_coverage")
+ERROR_KEYS = ("image_error", "truth_error", "floors")
 
 
 class ReportError(ValueError):
@@ -219,6 +219,27 @@ class Coverage:
 
 
 @dataclass(frozen=True)
+class Floors:
+    """How low the image error can go: the truth rendered by the method's own forward model (None without truth)
+    and the expected error of a perfect estimate under the sensor's noise (estimation.core.metrics.noise_floor)."""
+
+    truth: ImageError | None
+    noise: ImageError | None
+
+    def to_json(self) -> dict:
+        """report.json's floors."""
+        return {"truth": None if self.truth is None else self.truth.to_json(),
+                "noise": None if self.noise is None else self.noise.to_json()}
+
+    @classmethod
+    def from_json(cls, data: object, where: str = "floors") -> Floors:
+        """A recorded floors object."""
+        d = _object(where, data)
+        return cls(*(None if d.get(k) is None else ImageError.from_json(d[k], f"{where}.{k}")
+                     for k in ("truth", "noise")))
+
+
+@dataclass(frozen=True)
 class FullPathTimes:
     """What a full-path run (nothing left out) took on this session: the method and the observation geometry."""
 
@@ -283,9 +304,12 @@ class MethodReport:
     dropped_lamps: tuple[int, ...] = ()
     skipped: tuple[SkippedStage, ...] = ()
     coverage: Coverage | None = None
+    diffuse_coverage: Coverage | None = None             # the same by the diffuse (rho_d) state alone
+    specular_coverage: Coverage | None = None            # ... and by the specular (rho_s, sigma) state alone
     extra: dict[str, object] = field(default_factory=dict)      # the method's own fields (MethodOutput.report)
     image_error: ImageError | None = None
     truth_error: TruthError | None = None               # None: the session has no truth.exr
+    floors: Floors | None = None                         # None: an older report that does not say
 
     def to_json(self) -> dict:
         """report.json as the pipeline writes it: common fields, the method's own, then the errors."""
@@ -295,9 +319,12 @@ class MethodReport:
             "pruned": self.pruned, "full_path": None if self.full_path is None else self.full_path.to_json(),
             "dropped_lamps": list(self.dropped_lamps), "skipped": [e.to_json() for e in self.skipped],
             "coverage": None if self.coverage is None else self.coverage.to_json(),
+            "diffuse_coverage": None if self.diffuse_coverage is None else self.diffuse_coverage.to_json(),
+            "specular_coverage": None if self.specular_coverage is None else self.specular_coverage.to_json(),
             **self.extra,
             "image_error": None if self.image_error is None else self.image_error.to_json(),
             "truth_error": None if self.truth_error is None else self.truth_error.to_json(),
+            "floors": None if self.floors is None else self.floors.to_json(),
         }
 
     @classmethod
@@ -332,9 +359,14 @@ class MethodReport:
                 dropped_lamps=_integers("dropped_lamps", d.get("dropped_lamps", [])),
                 skipped=tuple(SkippedStage.from_json(e, f"skipped[{i}]") for i, e in enumerate(skipped)),
                 coverage=None if d.get("coverage") is None else Coverage.from_json(d["coverage"]),
+                diffuse_coverage=None if d.get("diffuse_coverage") is None
+                else Coverage.from_json(d["diffuse_coverage"], "diffuse_coverage"),
+                specular_coverage=None if d.get("specular_coverage") is None
+                else Coverage.from_json(d["specular_coverage"], "specular_coverage"),
                 extra={k: v for k, v in d.items() if k not in COMMON_KEYS and k not in ERROR_KEYS},
                 image_error=None if d.get("image_error") is None else ImageError.from_json(d["image_error"]),
                 truth_error=None if d.get("truth_error") is None else TruthError.from_json(d["truth_error"]),
+                floors=None if d.get("floors") is None else Floors.from_json(d["floors"]),
             )
         except ReportError as e:
             raise ReportError(f"{source}: {e}") from None

@@ -15,12 +15,21 @@ import numpy as np
 from app.configs import ESTIMATION, check_config, configs_dir, load_config, read_config
 from app.methods.events import Emitter, EstimationSink, Stage, emitter, silent
 from app.methods.local import run_local
-from app.methods.method_report import Coverage, FullPathTimes, ImageError, MethodReport, SkippedStage, TruthError
+from app.methods.method_report import (
+    Coverage,
+    Floors,
+    FullPathTimes,
+    ImageError,
+    MethodReport,
+    SkippedStage,
+    TruthError,
+)
 from app.methods.photon import forward_photon, run_photon
 from app.methods.prepared import (
     MethodOutput,
     PipelineError,
     Prepared,
+    at_points,
     captured_radiance,
     coverage,
     normal_confidence_map,
@@ -30,7 +39,8 @@ from app.methods.radiosity import forward_radiosity, run_radiosity
 from app.methods.savings import method_seconds_on_sample
 from app.session.publish import publish_results
 from app.session.store import REPORT, RESULTS_DIR, Session
-from estimation.core.metrics import image_error, parameter_errors
+from estimation.core.metrics import image_error, noise_floor, parameter_errors
+from estimation.core.rerender import render_direct
 from estimation.core.states import ESTIMATED, diffuse_state, specular_state
 from estimation.local import LocalConfig, local_config_from_dict
 from estimation.photon.inverse import PhotonConfig, photon_config_from_dict
@@ -148,13 +158,19 @@ METHODS["photon"] = _photon
 FORWARD_MODELS["photon"] = _photon_forward
 
 
-def evaluate(prep: Prepared, maps: dict[str, np.ndarray], flags: np.ndarray, predicted: np.ndarray) -> dict:
-    """Image error (Table 3) against the captures and, with truth.exr, parameter errors."""
+def evaluate(prep: Prepared, maps: dict[str, np.ndarray], flags: np.ndarray, predicted: np.ndarray, *,
+             method: str, cfg: EstimationConfig) -> dict:
+    """Image error (Table 3) against the captures, its floors (the truth through the method's own forward model,
+    the sensor noise) and, with truth.exr, parameter errors."""
     captured, usable = captured_radiance(prep)
-    out = {"image_error": image_error(captured, predicted, usable)}
+    out = {"image_error": image_error(captured, predicted, usable),
+           "floors": {"truth": None, "noise": noise_floor(captured, usable, prep.session.rig.sensor)}}
     truth = prep.session.read_truth()
     if truth is not None:
         t = {"rho_d": truth[0], "rho_s": truth[1], "sigma": truth[2]}
+        forward = FORWARD_MODELS.get(method)
+        at_truth = forward(prep, t, cfg) if forward else render_direct(prep.obs, *at_points(prep, t))
+        out["floors"]["truth"] = image_error(captured, np.asarray(at_truth, np.float64), usable)
         surface = prep.surface & np.isfinite(truth[2])
         d_est = surface & (diffuse_state(flags) == ESTIMATED)
         s_est = surface & (specular_state(flags) == ESTIMATED)
@@ -275,7 +291,7 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
         em.check()
         done[method] = out
         t0 = time.perf_counter()
-        errors = evaluate(prep, out.maps, out.flags, out.predicted)
+        errors = evaluate(prep, out.maps, out.flags, out.predicted, method=method, cfg=cfg)
         wall = {**prep.wall_s, **out.wall_s, "errors": time.perf_counter() - t0}
         wall_s = {k: round(v, 4) for k, v in wall.items()}
         wall_s["method_total"] = round(time.perf_counter() - t_m, 4)
@@ -289,9 +305,12 @@ def estimate_session(session: Session, methods: Sequence[str], cfg: EstimationCo
             shadow_rays=prep.obs.shadow_rays, pruned=prune,
             full_path=None if measured is None else FullPathTimes.from_json(measured),
             dropped_lamps=tuple(prep.dropped_lamps), skipped=tuple(SkippedStage.from_json(e) for e in skipped),
-            coverage=Coverage.from_json(coverage(out.flags)), extra=out.report,
+            coverage=Coverage.from_json(coverage(out.flags)),
+            diffuse_coverage=Coverage.from_json(coverage(out.flags, diffuse_state)),
+            specular_coverage=Coverage.from_json(coverage(out.flags, specular_state)), extra=out.report,
             image_error=ImageError.from_json(errors["image_error"]),
             truth_error=None if errors["truth_error"] is None else TruthError.from_json(errors["truth_error"]),
+            floors=Floors.from_json(errors["floors"]),
         )
         em.check()
         maps = {**out.maps, "normal_confidence": normal_confidence_map(prep)}   # docs/session-format.md

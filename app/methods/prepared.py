@@ -11,7 +11,7 @@ import numpy as np
 
 from app.methods.savings import shadow_rays_seconds
 from app.session.store import Session
-from estimation.core.fill import fill, window_mean_alike
+from estimation.core.fill import albedo_clusters, fill, material_values, window_mean_alike
 from estimation.core.normals import NormalConfig
 from estimation.core.observe import Observations, observation_geometry, select_lamps
 from estimation.core.states import (
@@ -19,6 +19,8 @@ from estimation.core.states import (
     ESTIMATED,
     NO_SURFACE,
     NOT_ESTIMABLE,
+    NOTE_LOBE_FROM_NEIGHBOURS,
+    NOTE_LOBE_OF_MATERIAL,
     NOTE_LOW_NORMAL_CONFIDENCE,
     WINDOW_FILLED,
     overall_state,
@@ -184,10 +186,25 @@ def captured_radiance(prep: Prepared) -> tuple[np.ndarray, np.ndarray]:
     return np.where(np.isfinite(prep.images), prep.images, 0.0) / sensor.gain, usable
 
 
+# own_rho_d(points [M], rho_s [M, 3], sigma [M]) -> rho_d [M, 3], whether each has one, and note bits [M] (a misfit):
+# a method's rho_d from the points' own observations with the given lobes held fixed (method I:
+# estimation.local.diffuse_given_lobe)
+OwnRhoD = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
 def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray, diffuse: np.ndarray,
-                  specular: np.ndarray, notes: np.ndarray, window: int, sigma_default: float,
+                  specular: np.ndarray, notes: np.ndarray, window: int, sigma_default: float, *,
+                  own_rho_d: OwnRhoD | None = None, materials: int | None = None
                   ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per-point estimates and states -> filled parameter maps (3.2) and the packed flags.
+
+    With materials (k), a lobe that the 3.2 window fill does not give (column interpolation, or none) is the
+    median lobe of the measured points of its material instead (k albedo clusters, fill.albedo_clusters; state
+    WINDOW_FILLED, note NOTE_LOBE_OF_MATERIAL): surfaces are a few materials, and a column's neighbours are not
+    its material (the streaks of 3.2's column interpolation).
+    With own_rho_d, a point whose rho_d is not estimated but whose lobe was filled so takes rho_d from its own
+    observations with that lobe (diffuse state ESTIMATED, note NOTE_LOBE_FROM_NEIGHBOURS, and what own_rho_d
+    notes): fill (3.2) is then left for the points with no usable observation.
 
     A point whose normal confidence is low (its own observations were divided by an unsure shading term) takes
     the 3.2 window mean of the rho_d of its confident estimated neighbours on its face instead, where it has any
@@ -196,10 +213,35 @@ def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: n
     0.121 with the lobes filled too, 0.116 without). Either way its flags carry NOTE_LOW_NORMAL_CONFIDENCE.
     """
     low = low_confidence_notes(prep) > 0
-    rho_d_map, d_new = fill_unsure(to_maps(prep, rho_d), state_map(prep, diffuse), prep, low, window, 0.0)
     spec = np.concatenate([rho_s, sigma[:, None]], axis=1)
     spec_f, s_new = fill(to_maps(prep, spec), state_map(prep, specular), prep.surface, window,
                          np.array([0, 0, 0, sigma_default]))
+    notes = np.asarray(notes, np.uint32).copy()
+    diffuse = np.asarray(diffuse).copy()
+    rho_d = np.array(rho_d, np.float64)
+    if materials is not None:
+        px = prep.obs.pixels
+        s_pt = s_new.reshape(-1)[px]
+        measured = s_pt == ESTIMATED
+        labels = albedo_clusters(rho_d, measured, materials)
+        lobe, has = material_values(spec_f.reshape(-1, 4)[px], measured, labels)
+        take = np.isin(s_pt, (COLUMN_INTERPOLATED, NOT_ESTIMABLE)) & has
+        flat_spec, flat_state = spec_f.reshape(-1, 4), s_new.reshape(-1)
+        flat_spec[px[take]] = lobe[take]
+        flat_state[px[take]] = WINDOW_FILLED
+        notes[take] |= NOTE_LOBE_OF_MATERIAL
+    if own_rho_d is not None:
+        px = prep.obs.pixels
+        s_pt = s_new.reshape(-1)[px]
+        todo = np.nonzero((diffuse != ESTIMATED) & np.isin(s_pt, (ESTIMATED, WINDOW_FILLED, COLUMN_INTERPOLATED)))[0]
+        if len(todo):
+            lobe = spec_f.reshape(-1, 4)[px[todo]]
+            got, ok, own_notes = own_rho_d(todo, lobe[:, :3], lobe[:, 3])
+            take = todo[ok]
+            rho_d[take] = got[ok]
+            diffuse[take] = ESTIMATED
+            notes[take] |= NOTE_LOBE_FROM_NEIGHBOURS | own_notes[ok].astype(np.uint32)
+    rho_d_map, d_new = fill_unsure(to_maps(prep, rho_d), state_map(prep, diffuse), prep, low, window, 0.0)
     note_map = np.zeros(prep.surface.size, np.uint32)
     note_map[prep.obs.pixels] = notes | low_confidence_notes(prep)
     flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
@@ -254,10 +296,11 @@ def fill_function(prep: Prepared, window: int) -> Callable[[np.ndarray, np.ndarr
     return fill_points
 
 
-def coverage(flags: np.ndarray) -> dict:
-    """Share of surface pixels in each overall state."""
-    st = overall_state(flags)
-    n = max(1, int((st != NO_SURFACE).sum()))
+def coverage(flags: np.ndarray, state: Callable[[np.ndarray], np.ndarray] = overall_state) -> dict:
+    """Share of surface pixels in each overall state (or in each state that `state` reads from the flags:
+    diffuse_state, specular_state)."""
+    n = max(1, int((overall_state(flags) != NO_SURFACE).sum()))
+    st = np.where(overall_state(flags) == NO_SURFACE, NO_SURFACE, state(flags))
     return {name: float((st == v).sum() / n) for name, v in (
         ("estimated", ESTIMATED), ("window_filled", WINDOW_FILLED),
         ("column_interpolated", COLUMN_INTERPOLATED), ("not_estimable", NOT_ESTIMABLE))}

@@ -274,6 +274,16 @@ def markdown(session: Session, results: list[MethodResult], held: dict[str, dict
                     "method s", "total s"], rows), "",
             "rho_d / rho_s, sigma estimated: share of surface pixels whose parameters come from their own "
             "observations (the rest are filled from neighbours, 3.2, or flagged not estimable).", ""]
+    floors = [(r.name, r.report.floors) for r in results if r.report.floors is not None]
+    if floors:
+        def cells(e: ImageError | None) -> list[str]:
+            return [_fmt(None if e is None else e.mean, 2), _fmt(None if e is None else e.relative_rmse, pct=True)]
+        out += ["### Floors of the image error", "",
+                "What a perfect estimate would score: `truth` is truth.exr's parameters rendered by the method's own "
+                "forward model (the forward model's own error; none without truth), `noise` the expected error of "
+                "the sensor's noise alone (the rig's noise model at each captured value).", "",
+                _table(["method", "truth mean", "truth relative RMSE", "noise mean", "noise relative RMSE"],
+                       [[name] + cells(f.truth) + cells(f.noise) for name, f in floors]), ""]
     out += ["## Notes in the flags", "",
             "Share of surface pixels whose flags carry each note (bits 16 and up, estimation/core/states.py; low "
             "normal confidence: docs/geometry.md).", "",

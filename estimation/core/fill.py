@@ -71,3 +71,36 @@ def window_mean_alike(values: np.ndarray, source: np.ndarray, normals: np.ndarra
             count += use
     has = count > 0
     return np.where(has[..., None], acc / np.where(has, count, 1.0)[..., None], 0.0), has
+
+
+def albedo_clusters(albedo: np.ndarray, source: np.ndarray, k: int, *, iterations: int = 20) -> np.ndarray:
+    """Material labels [N] of every point by its albedo [N, 3]: k-means (Lloyd) on the source points' albedos,
+    started from k quantiles of their brightness (deterministic), each point taking its nearest centre."""
+    feats = np.nan_to_num(np.asarray(albedo, np.float64))
+    src = feats[source]
+    if len(src) == 0:
+        return np.zeros(len(feats), np.int64)
+    order = np.argsort(src.sum(axis=1), kind="stable")
+    centres = src[order[((np.arange(k) + 0.5) / k * len(src)).astype(int)]]
+    for _ in range(iterations):
+        label = np.argmin(((src[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+        new = np.array([src[label == c].mean(axis=0) if (label == c).any() else centres[c] for c in range(k)])
+        if np.allclose(new, centres):
+            break
+        centres = new
+    return np.argmin(((feats[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+
+
+def material_values(values: np.ndarray, source: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per point the median of `values` [N, K] over the source points of its label (Lensch et al. 2003: one lobe
+    per material); -> values [N, K], and whether its material has a source [N]."""
+    out = np.full(values.shape, np.nan)
+    has = np.zeros(len(values), bool)
+    for c in np.unique(labels):
+        members = labels == c
+        src = members & source
+        if src.any():
+            out[members] = np.median(values[src], axis=0)
+            has[members] = True
+    return out, has
+

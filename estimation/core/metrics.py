@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimation.core.noise import noise_sd
+from estimation.core.rig import SensorConfig
+
 
 def image_error(captured: np.ndarray, predicted: np.ndarray, usable: np.ndarray) -> dict:
     """Table 3: mean and variance of |captured - predicted| summed over RGB on a 0-255 scale, and relative RMSE.
@@ -43,6 +46,36 @@ def _stats(est: np.ndarray, true: np.ndarray, rel_floor: float) -> dict:
     return {"rmse": float(np.sqrt(np.mean(err**2))), "mean_abs": float(np.mean(np.abs(err))),
             "mean_rel": float(rel.mean()) if rel.size else None, "n": int(est.size)}
 
+
+def noise_floor(captured: np.ndarray, usable: np.ndarray, sensor: SensorConfig) -> dict:
+    """The image error (as image_error, Table 3) a perfect estimate would have: the sensor noise alone.
+
+    Per usable value the noise is Gaussian with noise_sd of the captured value (the rig's sensor model, in
+    radiance units), so |captured - truth| per channel is half-normal: mean sd sqrt(2/pi), variance sd^2 (1 -
+    2/pi); each capture is scaled to 0-255 as image_error scales it. The relative RMSE is sqrt(sum sd^2 / sum c^2).
+    """
+    means, variances, sd2, c2, per_lamp = [], [], 0.0, 0.0, []
+    for p in range(captured.shape[0]):
+        m = usable[p]
+        if not m.any():
+            per_lamp.append(None)
+            continue
+        c = captured[p][m]
+        top = float(np.percentile(c, 99.9))
+        scale = 255.0 / top if top > 0 else 0.0
+        sd = noise_sd(c * sensor.gain, sensor) / sensor.gain                  # [n, 3] radiance units
+        mean = np.sqrt(2 / np.pi) * sd.sum(axis=1) * scale
+        var = (1 - 2 / np.pi) * (sd**2).sum(axis=1) * scale**2
+        means.append(mean)
+        variances.append(var)
+        sd2 += float(np.sum(sd**2))
+        c2 += float(np.sum(c**2))
+        per_lamp.append({"mean": float(mean.mean()), "variance": float(var.mean() + mean.var()), "scale_255": top})
+    if not means:
+        return {"mean": None, "variance": None, "relative_rmse": None, "per_lamp": per_lamp}
+    mean, var = np.concatenate(means), np.concatenate(variances)
+    return {"mean": float(mean.mean()), "variance": float(var.mean() + mean.var()),
+            "relative_rmse": float(np.sqrt(sd2 / c2)) if c2 > 0 else None, "per_lamp": per_lamp}
 
 def parameter_errors(est: dict[str, np.ndarray], truth: dict[str, np.ndarray], masks: dict[str, np.ndarray]) -> dict:
     """Errors of rho_d (per channel and overall), rho_s and sigma, each over its own mask [R, C].

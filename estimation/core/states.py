@@ -24,9 +24,12 @@ NOTE_CLIPPED_EXCLUDED = 1 << 18        # a saturated observation was left out
 NOTE_DIVERGED = 1 << 19                # an interreflection solve could not be trusted here
 NOTE_MISFIT = 1 << 20                  # the model does not explain the observations within the noise
 NOTE_LOW_NORMAL_CONFIDENCE = 1 << 21   # the range scan's normal here is unsure (a crease, a depth edge, a spike)
+NOTE_LOBE_FROM_NEIGHBOURS = 1 << 22    # rho_d from the pixel's own observations with its neighbours' lobe
+NOTE_LOBE_OF_MATERIAL = 1 << 23        # the lobe is its material's (albedo cluster's median), not a neighbour's
 NOTE_NAMES = {NOTE_SPECULAR_NOT_DETECTED: "specular not detected", NOTE_ILL_CONDITIONED: "ill-conditioned",
               NOTE_CLIPPED_EXCLUDED: "clipped observation excluded", NOTE_DIVERGED: "interreflection untrusted",
-              NOTE_MISFIT: "model misfit", NOTE_LOW_NORMAL_CONFIDENCE: "low normal confidence"}
+              NOTE_MISFIT: "model misfit", NOTE_LOW_NORMAL_CONFIDENCE: "low normal confidence",
+              NOTE_LOBE_FROM_NEIGHBOURS: "lobe from neighbours", NOTE_LOBE_OF_MATERIAL: "lobe of its material"}
 
 
 def pack_flags(diffuse: np.ndarray, specular: np.ndarray, notes: np.ndarray) -> np.ndarray:

@@ -167,3 +167,28 @@ def test_black_surface_gives_small_non_negative_albedo():
         assert (res.rho_d >= 0).all() and np.isfinite(res.rho_d).all()
         est = res.diffuse_state == ESTIMATED
         assert np.abs(res.rho_d[est] - 0.002).mean() < 0.01
+
+
+def test_diffuse_given_the_true_lobe_recovers_rho_d_from_observations_that_cannot_measure_the_lobe():
+    # every observation far from the mirror direction but for one: the joint fit cannot pin the lobe down, the
+    # albedo still follows from the point's own observations once a lobe is given
+    from estimation.local import diffuse_given_lobe
+    rng = np.random.default_rng(4)
+    n, p = 200, 4
+    theta_r = np.radians(rng.uniform(25, 50, (p, n)))
+    obs = make_obs(rng.uniform(0.4, 1.0, (p, n)), theta_r, rng.uniform(0.5, 1.0, n))
+    rd, rs, sg = truth(n, rho_s=0.3, sigma=0.3)
+    img = render(obs, rd, rs, sg, QUIET, noise=False)
+    got, reduced, n_obs = diffuse_given_lobe(obs, img, QUIET, LocalConfig(), rs, sg)
+    np.testing.assert_allclose(got, rd, rtol=1e-6)
+    assert (n_obs == p).all() and (reduced < 1e-6).all()
+    wrong, reduced_wrong, _ = diffuse_given_lobe(obs, img, QUIET, LocalConfig(), np.zeros_like(rs), sg)
+    assert (wrong.mean(axis=1) > rd.mean(axis=1)).all() and (reduced_wrong > 1).all()   # no lobe: albedo inflated
+
+
+def test_diffuse_given_a_lobe_is_finite_without_usable_observations():
+    from estimation.local import diffuse_given_lobe
+    obs = make_obs(np.zeros((2, 3)), np.zeros((2, 3)), np.ones(3))
+    got, reduced, n_obs = diffuse_given_lobe(obs, np.zeros((2, 3, 3)), SENSOR, LocalConfig(), np.zeros((3, 3)),
+                                             np.full(3, 0.1))
+    assert np.isfinite(got).all() and (n_obs == 0).all() and np.isinf(reduced).all()

@@ -11,7 +11,7 @@ from app.cli.main import main
 from app.methods.pipeline import EstimationConfig, PipelineError, estimate_session, parse_methods
 from app.session.store import Session
 from estimation.core.rig import RigConfig
-from estimation.core.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state
+from estimation.core.states import ESTIMATED, NO_SURFACE, diffuse_state, overall_state, specular_state
 from estimation.local import LocalConfig
 
 RIG = RigConfig(n_rows=96, n_cols=96)
@@ -84,6 +84,43 @@ def test_report_has_stage_times_coverage_and_image_error(sessions):
     assert r.image_error.mean >= 0 and r.image_error.relative_rmse < 0.2
     assert abs(sum(r.coverage.to_json().values()) - 1) < 1e-9
     assert any(s.stage == "shadow rays" for s in r.skipped)
+
+
+def test_report_separates_the_diffuse_and_specular_states(sessions):
+    r = run(sessions("sphere", "default"), "paper")
+    res = Session.open(r.session).read_results("local")
+    surface = overall_state(res.flags) != NO_SURFACE
+    assert r.diffuse_coverage.estimated == pytest.approx((diffuse_state(res.flags) == ESTIMATED)[surface].mean())
+    assert r.specular_coverage.estimated == pytest.approx((specular_state(res.flags) == ESTIMATED)[surface].mean())
+    assert r.coverage.estimated <= min(r.diffuse_coverage.estimated, r.specular_coverage.estimated)
+    for c in (r.diffuse_coverage, r.specular_coverage):
+        assert abs(sum(c.to_json().values()) - 1) < 1e-9
+
+
+def test_floors_are_the_truth_through_the_forward_model_and_the_sensor_noise(sessions):
+    # a noisy convex scene estimated by method I (direct light only: its forward model is exact on the sphere):
+    # the truth scores the noise floor, and the estimate scores no better than the truth
+    r = run(sessions("sphere", "default"), "robust")
+    truth, noise = r.floors.truth, r.floors.noise
+    assert truth.mean == pytest.approx(noise.mean, rel=0.1)
+    assert truth.relative_rmse == pytest.approx(noise.relative_rmse, rel=0.1)
+    assert r.image_error.mean >= 0.95 * truth.mean
+
+
+def test_floors_without_truth_give_only_the_noise(sessions, tmp_path):
+    s = sessions("sphere", "default")
+    copy = Session.open(shutil.copytree(s.path, tmp_path / "copy", ignore=shutil.ignore_patterns("results")))
+    (copy.path / "truth.exr").unlink()
+    r = run(copy, "paper")
+    assert r.floors.truth is None and r.floors.noise.mean > 0
+
+
+def test_cli_table_shows_the_floors_and_each_state(sessions, capsys):
+    s = sessions("sphere", "default")
+    assert main(["estimate", str(s.path), "--methods", "I"]) == 0
+    out = capsys.readouterr().out
+    assert "rho_d own" in out and "lobe own" in out and "floors: what a perfect estimate scores" in out
+    assert "noise RMSE" in out.split("floors:")[1]
 
 
 def test_results_written_with_all_channels_and_flags(sessions):
