@@ -62,7 +62,7 @@ class LocalConfig:
     sigma_default: float = 0.1       # sigma written where no specular lobe was detected (rho_s = 0 there)
     detect_theta_deg: float = 5.0    # "no lobe" (rho_s = 0) is concluded only from an observation this close
                                      # to the mirror direction; farther, an undetected lobe is not estimable
-    materials: int = 8               # robust: a lobe that no neighbour gives is its material's: the median lobe
+    materials: int = 4               # robust: a lobe that no neighbour gives is its material's: the median lobe
                                      # of the measured points of the same of this many albedo clusters
 
     def __post_init__(self) -> None:
@@ -396,11 +396,13 @@ def _lobe_sd(sigma: np.ndarray, rho_s: np.ndarray, a: np.ndarray, th: np.ndarray
 
 
 def diffuse_given_lobe(obs: Observations, images: np.ndarray, sensor: SensorConfig, cfg: LocalConfig,
-                       rho_s: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       rho_s: np.ndarray, sigma: np.ndarray, *, indirect: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """rho_d [N, 3] (>= 0) from each point's own usable observations with its lobe (rho_s [N, 3], sigma [N]) held
     fixed: eq. 1's weighted least squares in rho_d alone; also the reduced chi^2 [N] (inf without a degree of
     freedom) and the usable observations [N]. Where a point cannot measure its lobe, a lobe from elsewhere still
-    lets its own observations give its albedo."""
+    lets its own observations give its albedo. indirect [P, N, 3]: diffusely interreflected irradiance at each
+    observation (method II, eq. 8's H), lit by the same albedo: I = rho_d/pi (E cos theta_d + H) + specular."""
     radiance = to_radiance(images, sensor)
     usable = usable_observations(obs, images, sensor, cfg.cos_min)
     radiance = np.where(usable[..., None], radiance, 0.0)
@@ -408,10 +410,14 @@ def diffuse_given_lobe(obs: Observations, images: np.ndarray, sensor: SensorConf
     g = np.exp(-0.5 * fx.th2 / np.maximum(sigma, 1e-12)[None] ** 2) / fx.cv[None]        # [P, N]
     y = np.where(usable[..., None], fx.wy / np.where(fx.w > 0, fx.w, 1.0)[..., None], 0.0)
     rest = y - g[..., None] * rho_s[None]                                                # [P, N, 3] per unit E
-    b1 = np.einsum("pn,pnc->nc", fx.w * fx.a, rest)
-    a11 = fx.a11[:, None]
-    kd = np.maximum(b1, 0.0) / np.where(a11 > 0, a11, 1.0)
-    chi2 = np.sum(fx.w[..., None] * (rest - fx.a[..., None] * kd[None]) ** 2, axis=(0, 2))
+    basis = np.broadcast_to(fx.a[..., None], rest.shape)                                  # diffuse per unit E
+    if indirect is not None:
+        e = np.where(usable, obs.irradiance.astype(np.float64), 1.0)
+        basis = basis + np.where(usable[..., None], np.asarray(indirect, np.float64) / e[..., None], 0.0)
+    wb = fx.w[..., None] * basis
+    a11 = np.sum(wb * basis, axis=0)
+    kd = np.maximum(np.sum(wb * rest, axis=0), 0.0) / np.where(a11 > 0, a11, 1.0)
+    chi2 = np.sum(fx.w[..., None] * (rest - basis * kd[None]) ** 2, axis=(0, 2))
     n_obs = usable.sum(axis=0)
     dof = 3 * n_obs - 3
     reduced = np.where(dof > 0, chi2 / np.maximum(dof, 1), np.inf)

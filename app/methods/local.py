@@ -64,16 +64,17 @@ def specular_points(prep: Prepared, cfg: LocalConfig) -> np.ndarray | None:
     return None if points.any() else points
 
 
-def own_rho_d_function(prep: Prepared, cfg: LocalConfig) -> OwnRhoD:
+def own_rho_d_function(prep: Prepared, cfg: LocalConfig, indirect: np.ndarray | None = None) -> OwnRhoD:
     """Method I's rho_d of given points from their own observations with a lobe held fixed (diffuse_given_lobe),
     wherever a point has a usable observation; flagged NOTE_MISFIT where the fit leaves a reduced chi^2 above
     max_reduced_chi2 or an albedo above 1 (RIG.md: light the direct model cannot explain, as the joint fit
-    flags it)."""
+    flags it). indirect [P, N, 3]: method II's interreflected irradiance at the observations."""
     sensor = prep.session.rig.sensor
 
     def own(points: np.ndarray, rho_s: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sub = select_points(prep.obs, points)
-        rho_d, reduced, n_obs = diffuse_given_lobe(sub, prep.images[:, points], sensor, cfg, rho_s, sigma)
+        rho_d, reduced, n_obs = diffuse_given_lobe(sub, prep.images[:, points], sensor, cfg, rho_s, sigma,
+                                                   indirect=None if indirect is None else indirect[:, points])
         misfit = (np.isfinite(reduced) & (reduced > cfg.max_reduced_chi2)) | (rho_d.max(axis=1) > 1.0 + RHO_D_SLACK)
         return rho_d, n_obs >= 1, np.where(misfit, NOTE_MISFIT, 0)
     return own

@@ -244,6 +244,8 @@ def fill_and_flag(prep: Prepared, rho_d: np.ndarray, rho_s: np.ndarray, sigma: n
     rho_d_map, d_new = fill_unsure(to_maps(prep, rho_d), state_map(prep, diffuse), prep, low, window, 0.0)
     note_map = np.zeros(prep.surface.size, np.uint32)
     note_map[prep.obs.pixels] = notes | low_confidence_notes(prep)
+    # a borrowed lobe's rho_d that the face fill of an unsure normal replaced is not the pixel's own any more
+    note_map[d_new.reshape(-1) != ESTIMATED] &= ~np.uint32(NOTE_LOBE_FROM_NEIGHBOURS)
     flags = pack_flags(d_new, s_new, note_map.reshape(prep.surface.shape))
     return {"rho_d": rho_d_map, "rho_s": spec_f[..., :3], "sigma": spec_f[..., 3]}, flags
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from app.methods.events import Emitter, Stage, silent
-from app.methods.local import run_local
+from app.methods.local import own_rho_d_function, run_local
 from app.methods.prepared import MethodOutput, Prepared, at_points, fill_and_flag, fill_function, gap_test
 from app.session import atomic
 from estimation.core.raycast import RayCaster
@@ -197,8 +197,11 @@ def run_radiosity(prep: Prepared, cfg: RadiosityConfig, local_cfg: LocalConfig, 
                              fill_function(prep, local_cfg.window), cfg.lobe_rho_d).result
     wall["radiosity"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    beyond = local_cfg.variant != "paper"      # the robust variant's lobes for every pixel (docs/method-local.md)
     maps, flags = fill_and_flag(prep, est.rho_d, est.rho_s, est.sigma, est.diffuse_state, est.specular_state,
-                                est.notes, local_cfg.window, local_cfg.sigma_default)
+                                est.notes, local_cfg.window, local_cfg.sigma_default,
+                                own_rho_d=own_rho_d_function(prep, local_cfg, inter.irradiance) if beyond else None,
+                                materials=local_cfg.materials if beyond else None)
     wall["fill"] = time.perf_counter() - t0
     events.emit(Stage.FORWARD, "forward radiosity", at=0.8)
     t0 = time.perf_counter()

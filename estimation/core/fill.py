@@ -76,7 +76,8 @@ def window_mean_alike(values: np.ndarray, source: np.ndarray, normals: np.ndarra
 def albedo_clusters(albedo: np.ndarray, source: np.ndarray, k: int, *, iterations: int = 20) -> np.ndarray:
     """Material labels [N] of every point by its albedo [N, 3]: k-means (Lloyd) on the source points' albedos,
     started from k quantiles of their brightness (deterministic), each point taking its nearest centre."""
-    feats = np.nan_to_num(np.asarray(albedo, np.float64))
+    a = np.maximum(np.nan_to_num(np.asarray(albedo, np.float64)), 0.0)
+    feats = a / np.maximum(a.sum(axis=1, keepdims=True), 1e-12)                # chromaticity
     src = feats[source]
     if len(src) == 0:
         return np.zeros(len(feats), np.int64)
