@@ -37,6 +37,8 @@ from estimation.core.observe import observations_from_arrays
 from estimation.core.rig import SensorConfig
 from estimation.core.states import (
     ESTIMATED,
+    NOTE_LOBE_FROM_NEIGHBOURS,
+    NOTE_LOBE_OF_MATERIAL,
     NOTE_LOW_NORMAL_CONFIDENCE,
     NOTE_NAMES,
     STATE_NAMES,
@@ -49,8 +51,8 @@ from estimation.planning.planner import PlannerConfig
 from sim.scenes import SCENE_NAMES
 
 __all__ = [
-    "ESTIMATED", "NOTE_LOW_NORMAL_CONFIDENCE", "NOTE_NAMES", "STATE_NAMES", "diffuse_state", "overall_state",
-    "specular_state",
+    "ESTIMATED", "NOTE_LOBE_FROM_NEIGHBOURS", "NOTE_LOBE_OF_MATERIAL", "NOTE_LOW_NORMAL_CONFIDENCE", "NOTE_NAMES",
+    "STATE_NAMES", "diffuse_state", "overall_state", "specular_state",
     "EXPORT_FORMATS", "ExportResult", "export",
     "EstimationConfig", "EstimationEvent", "LocalConfig", "LocalResult", "MethodReport", "MethodResult",
     "PlanOutcome", "PlannerConfig", "SCENE_NAMES", "SensorConfig", "Session", "SessionError", "estimate",
@@ -146,7 +148,8 @@ def estimate_local_arrays(points: np.ndarray, normals: np.ndarray, view: np.ndar
     uses only points inside its range grid, not on a depth edge; None: all); theta_th1/2: the T_diff / T_both
     thresholds of eqs. 3-4; sensor: how a recorded value relates to radiance (gain, saturation, noise; default
     RIG.md's); config: method I's knobs (default configs/estimation.toml's [local]). Per point: rho_d, rho_s,
-    sigma, their states and notes.
+    sigma, their states and notes: the fit alone, without a session's steps on its image grid (the 3.2 fill,
+    lobes from neighbours or the material, low-confidence normals' face fill).
     """
     obs = observations_from_arrays(points, normals, view, lamp_positions, intensity=intensity, shadowed=shadowed,
                                    reliable=reliable_normals, theta_th1=np.radians(theta_th1_deg),

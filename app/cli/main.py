@@ -215,10 +215,10 @@ def format_reports(reports: dict[str, MethodReport]) -> str:
     floors = {name: r.floors for name, r in reports.items() if r.floors is not None}
     if floors:
         lines += ["", "floors: what a perfect estimate scores",
-                  f"{'method':<10} {'truth img':>9} {'truth RMSE':>10} {'noise img':>9} {'noise RMSE':>10}"]
+                  f"{'':<10} {'method':<10} {'truth img':>9} {'truth RMSE':>10} {'noise img':>9} {'noise RMSE':>10}"]
         for name, f in floors.items():
             t, n = f.truth or ImageError(None, None, None), f.noise or ImageError(None, None, None)
-            lines.append(f"{name:<10} {num(t.mean)} {pct(t.relative_rmse):>10} {num(n.mean)} "
+            lines.append(f"{'floor':<10} {name:<10} {num(t.mean)} {pct(t.relative_rmse):>10} {num(n.mean)} "
                          f"{pct(n.relative_rmse):>10}")
     lines.append("img mean/var: |captured - re-rendered| summed over RGB, 0-255 = each capture's 99.9th percentile;"
                  " re-rendered by each method's own forward model; parameter errors: mean relative, over estimated "

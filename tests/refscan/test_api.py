@@ -52,9 +52,11 @@ def test_method_one_on_bare_arrays_matches_the_session_run(example, tmp_path):
                                         sensor=rig.sensor)
     res = example["local"]
     rows, cols = np.divmod(obs.pixels, rig.n_cols)
-    # a session's low-confidence normals (range scan) take rho_d from their face on the image grid afterwards,
-    # which bare arrays have no grid for: those points are compared by their flag alone
-    unsure = (res.flags[rows, cols] & refscan.NOTE_LOW_NORMAL_CONFIDENCE) != 0
+    # a session's grid steps after the fit, which bare arrays have no grid for, are compared by their flag alone:
+    # low-confidence normals take rho_d from their face; a pixel without its own lobe takes rho_d from its own
+    # observations with a lobe from its neighbours or its material (the robust variant)
+    grid_step = refscan.NOTE_LOW_NORMAL_CONFIDENCE | refscan.NOTE_LOBE_FROM_NEIGHBOURS
+    unsure = (res.flags[rows, cols] & grid_step) != 0
     assert (refscan.diffuse_state(res.flags[rows, cols])[unsure] != refscan.ESTIMATED).sum() > 0
     own = (refscan.diffuse_state(res.flags[rows, cols]) == refscan.ESTIMATED) & (got.diffuse_state == refscan.ESTIMATED)
     assert own.sum() >= 40                                  # enough points to compare (measured 44 at 48x48)

@@ -17,17 +17,18 @@ LAMPS = [5, 17, 29, 41, 53, 18, 30, 26]
 METHODS = ("local", "radiosity", "photon")
 
 # The keys `refscan estimate --json` printed (and report.json held) on main's code before MethodReport, for this
-# concave session, in their order: the common fields, each method's own, then the errors.
+# concave session, in their order: the common fields, each method's own, then the errors; the keys added since
+# (diffuse_coverage, specular_coverage, floors: issue 22) come after those they sit beside.
 COMMON = ["method", "session", "size", "lamps", "wall_s", "shadow_rays", "pruned", "full_path", "dropped_lamps",
-          "skipped", "coverage"]
+          "skipped", "coverage", "diffuse_coverage", "specular_coverage"]
 TOP_KEYS = {
-    "local": COMMON + ["variant", "image_error", "truth_error"],
+    "local": COMMON + ["variant", "image_error", "truth_error", "floors"],
     "radiosity": COMMON + ["variant", "per_column", "albedo_rule", "depth_jump", "form_factors", "interreflection",
                            "solver", "interreflection_skipped", "not_modelled", "flag_notes", "image_error",
-                           "truth_error"],
+                           "truth_error", "floors"],
     "photon": COMMON + ["initial", "variant", "photons_per_lamp", "iterations", "best_iteration", "iterations_run",
                         "points_by_iteration", "photons", "interreflection", "interreflection_skipped", "flag_notes",
-                        "table3", "image_error", "truth_error"],
+                        "table3", "image_error", "truth_error", "floors"],
 }
 STATS = ["rmse", "mean_abs", "mean_rel", "n"]
 PARAM_KEYS = {"rho_d": STATS + ["R", "G", "B"], "rho_s": STATS + ["R", "G", "B"], "sigma": STATS}
@@ -135,12 +136,14 @@ def test_truth_rel_is_none_without_truth():
 def test_an_older_report_without_the_newer_fields_reads(estimated):
     s, _ = estimated["sphere"]
     data = recorded(s, "local")
-    for key in ("pruned", "full_path", "dropped_lamps", "shadow_rays", "coverage", "truth_error"):
+    for key in ("pruned", "full_path", "dropped_lamps", "shadow_rays", "coverage", "truth_error", "diffuse_coverage",
+                "specular_coverage", "floors"):
         data.pop(key)
     data["skipped"] = [{"stage": e["stage"], "why": e["why"]} for e in data["skipped"]]
     rep = MethodReport.from_json(data)
     assert rep.pruned is None and rep.full_path is None and rep.dropped_lamps == () and rep.coverage is None
     assert rep.truth_error is None and rep.truth_rel("rho_d") is None
+    assert rep.diffuse_coverage is None and rep.specular_coverage is None and rep.floors is None
     assert rep.skipped[0].saved_s is None and rep.skipped[0].saved_how is None
     assert rep.lamps == tuple(data["lamps"]) and rep.total_s == data["wall_s"]["total"]
     assert rep.extra == {"variant": data["variant"]}

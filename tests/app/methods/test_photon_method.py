@@ -13,7 +13,7 @@ from app.methods.pipeline import EstimationConfig, estimate_session, load_estima
 from app.methods.prepared import at_points, prepare
 from app.session.store import Session
 from estimation.core.rig import RigConfig
-from estimation.core.states import ESTIMATED, NOTE_DIVERGED, NOTE_MISFIT, diffuse_state
+from estimation.core.states import ESTIMATED, NOTE_DIVERGED, NOTE_LOBE_FROM_NEIGHBOURS, NOTE_MISFIT, diffuse_state
 from estimation.core.surface import range_to_mesh
 from estimation.local import LocalConfig, usable_observations
 from estimation.photon.inverse import PhotonConfig, PhotonConfigError, estimate_photon, photon_config_from_dict
@@ -201,7 +201,8 @@ def test_duck_rho_d_of_method_three_has_no_tail_of_lobes_that_took_albedo(duck):
     ok = np.isfinite(truth[2]) & (truth[0].mean(-1) > 0.02)
     res = {m: s.read_results(m) for m in ("local", "radiosity", "photon")}
     for r in res.values():
-        ok &= diffuse_state(r.flags) == ESTIMATED
+        # the points each method fits whole (not those given a lobe from their neighbours or material)
+        ok &= (diffuse_state(r.flags) == ESTIMATED) & ((r.flags & NOTE_LOBE_FROM_NEIGHBOURS) == 0)
     err = np.abs(res["photon"].params["rho_d"] - truth[0]).mean(-1)[ok] / truth[0].mean(-1)[ok]
     assert err.mean() < 0.03                    # measured 2.01 % on the 3554 points all three estimate (was 3.5 %)
     # measured 5 points; was 125 (46 with 5.4's row interpolation; 89 while the lobe fill's window stayed at two
@@ -209,13 +210,12 @@ def test_duck_rho_d_of_method_three_has_no_tail_of_lobes_that_took_albedo(duck):
     assert (err > 0.2).sum() < 0.02 * ok.sum()
 
 
-def test_textured_mesh_image_error_of_method_three_well_below_one_and_two(spot):
+def test_textured_mesh_image_error_of_method_three_below_one_and_two(spot):
     _, r = spot
     common = table3(r)
-    assert common["photon"] < 0.8 * min(common["local"], common["radiosity"])   # measured 13.7 vs 21.7 (I), 21.0 (II)
-    # Table 3's order II < I: with rho_d fitted together with the lobes method II keeps (radiosity.lobe_rho_d
-    # "fit"); eq. 9's albedo at those points gave 22.3
-    assert common["radiosity"] < common["local"]
+    # measured 14.58 vs 15.57 (I), 16.15 (II). Before methods I and II took lobes from their neighbours and
+    # materials (issue 22) they scored 22.2 and 21.6 and III 14.56: III is unchanged, I and II came closer
+    assert common["photon"] < min(common["local"], common["radiosity"])
     te = {m: {k: r[m].truth_rel(k) for k in ("rho_d", "rho_s", "sigma")} for m in ("local", "radiosity", "photon")}
     assert all(np.isfinite(e[k]) for e in te.values() for k in ("rho_d", "rho_s", "sigma"))
     # method II's edge rule keeps the texture (the paper's patch mean blurs it: 27 % here)
@@ -241,8 +241,9 @@ def test_joint_solver_error_never_increases_and_converges_within_ten_iterations(
     # pixels (Table 3): measured relative RMSE 0.112 vs 0.143. (The error of the start itself, 0.104, now
     # includes the lobe fill's median prior; with 5.4's row interpolation it was 0.125, and 0.175 when that
     # still spread single odd lobes over whole rows; the end is 0.093 either way.)
+    # measured 0.116 vs 0.140 for method II (0.147 before II took lobes from its neighbours and materials)
     t3 = duck[1]["photon"].extra["table3"]["methods"]
-    assert t3["photon"]["relative_rmse"] < 0.8 * t3["radiosity"]["relative_rmse"]
+    assert t3["photon"]["relative_rmse"] < 0.85 * t3["radiosity"]["relative_rmse"]
     assert all(it["elapsed_s"] >= 0 for it in its)
 
 
