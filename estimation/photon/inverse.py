@@ -35,6 +35,7 @@ from functools import partial
 import numpy as np
 
 from estimation.core.config_table import EstimationConfigError, check_values, config_from_table
+from estimation.core.fill import albedo_clusters, material_values
 from estimation.core.normals import NormalConfig
 from estimation.core.observe import T_BOTH, T_DIFF, Observations
 from estimation.core.rig import SensorConfig
@@ -68,7 +69,7 @@ from estimation.photon.forward import (
 
 VARIANTS = ("paper", "joint")
 INITIALS = ("auto", "radiosity", "local")
-LOBE_FILLS = ("median", "row")
+LOBE_FILLS = ("median", "row", "material")
 
 
 class PhotonConfigError(EstimationConfigError):
@@ -103,6 +104,8 @@ class PhotonConfig:
     rho_d_max: float = 1.0            # rho_d is kept <= this; a point that hits it is flagged
     row_min_sources: int = 3          # the lobe fill needs this many measured lobes in the row (window)
     lobe_fill: str = "median"         # lobes not measured: "median" of the nearest measured (neighbour_fill), "row"
+                                      # (5.4), "material" (the median of its albedo cluster's measured lobes)
+    materials: int = 4                # material: albedo clusters (estimation/core/fill.py albedo_clusters)
     lobe_fill_nearest: int = 8        # median: of this many nearest measured lobes
     lobe_fill_rows: int = 2           # median: within this many rows of the point
 
@@ -130,7 +133,8 @@ class PhotonConfig:
             (0 <= self.min_indirect_share < 1, "min_indirect_share", "in [0, 1)"),
             (self.rho_d_max > 0, "rho_d_max", "> 0"),
             (self.row_min_sources >= 1, "row_min_sources", "an integer >= 1"),
-            (self.lobe_fill in LOBE_FILLS, "lobe_fill", "'median' or 'row'"),
+            (self.lobe_fill in LOBE_FILLS, "lobe_fill", "'median', 'row' or 'material'"),
+            (isinstance(self.materials, int) and self.materials >= 1, "materials", "an integer >= 1"),
             (self.lobe_fill_nearest >= 1, "lobe_fill_nearest", "an integer >= 1"),
             (self.lobe_fill_rows >= 0, "lobe_fill_rows", "an integer >= 0"),
         ]
@@ -257,9 +261,14 @@ def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, s
 
 
 def fill_lobes(spec: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
-               cfg: PhotonConfig) -> tuple[np.ndarray, np.ndarray]:
+               cfg: PhotonConfig, albedo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The lobes [N, 4] (rho_s RGB, sigma) of the points without a measured one, by cfg.lobe_fill: "row" (the
-    paper's 5.4 interpolation along the row) or "median" (neighbour_fill); -> values, filled [N]."""
+    paper's 5.4 interpolation along the row), "median" (neighbour_fill) or "material" (the median measured lobe
+    of the point's cluster of albedo [N, 3], as methods I and II); -> values, filled [N]."""
+    if cfg.lobe_fill == "material":
+        values, has = material_values(spec, source, albedo_clusters(albedo, source, cfg.materials))
+        filled = ~source & has
+        return np.where(filled[:, None], values, spec), filled
     if cfg.lobe_fill == "row":
         return row_fill(spec, source, pixels, shape, cfg.row_min_sources)
     return neighbour_fill(spec, source, pixels, shape, cfg.row_min_sources, cfg.lobe_fill_nearest,
@@ -278,7 +287,7 @@ def lobe_prior(params: Params, measured: np.ndarray, pixels: np.ndarray, shape: 
     """rho_s [N, 3] and sigma [N] where the lobe is measured, the fill of those elsewhere (fill_lobes); where too
     few lobes are measured nearby, the given lobes (the initial method's 3.2 fill) stay."""
     spec = np.concatenate([params[1], params[2][:, None]], axis=1)
-    out, _ = fill_lobes(spec, measured, pixels, shape, cfg)
+    out, _ = fill_lobes(spec, measured, pixels, shape, cfg, params[0])
     return out[:, :3], out[:, 3]
 
 
@@ -550,7 +559,8 @@ def joint_decision(fit: JointFit, t: FitTerms, obs: Observations, local: LocalCo
     spec = np.concatenate([fit.ks, fit.sigma[:, None]], axis=1)
     # a lobe measured where the normal is unsure (normals.py) stays the point's own but does not spread: one odd
     # lobe there sets the fill of every unmeasured neighbour in its rows
-    interp, filled = fill_lobes(spec, kept & confident_normals(obs), pixels, shape, cfg)
+    albedo = np.pi * np.where(kept[:, None], fit.kd, fit.kd_diffuse)
+    interp, filled = fill_lobes(spec, kept & confident_normals(obs), pixels, shape, cfg, albedo)
     kd_c, chi2_c = diffuse_given_lobe(t, current[0], current[1], s_of(current[1]))
     sg_f = np.where(filled, interp[:, 3], current[1])
     kd_r, chi2_r = diffuse_given_lobe(t, np.where(filled[:, None], interp[:, :3], current[0]), sg_f, s_of(sg_f))

@@ -103,3 +103,18 @@ def test_lobe_fill_leaves_a_window_with_too_few_sources_even_when_grown():
     values[[5, 40]], source[[5, 40]] = (0.2, 0.1), True
     out, filled = neighbour_fill(values, source, pixels, shape, 3, 8, 2)
     assert not filled.any() and np.array_equal(out, values)
+
+
+def test_material_lobe_fill_takes_the_lobe_of_the_points_albedo_cluster():
+    from estimation.photon.inverse import fill_lobes
+    n = 40
+    albedo = np.vstack([np.tile([0.6, 0.1, 0.1], (20, 1)), np.tile([0.2, 0.2, 0.6], (20, 1))])
+    spec = np.vstack([np.tile([0.4, 0.4, 0.4, 0.05], (20, 1)), np.tile([0.1, 0.1, 0.1, 0.3], (20, 1))])
+    source = np.ones(n, bool)
+    source[[5, 30]] = False
+    spec[[5, 30]] = [9.0, 9.0, 9.0, 9.0]                                # whatever the initial method gave
+    out, filled = fill_lobes(spec, source, np.arange(n), (1, n), PhotonConfig(lobe_fill="material", materials=2),
+                             albedo)
+    assert filled.tolist() == [i in (5, 30) for i in range(n)]
+    np.testing.assert_allclose(out[5], [0.4, 0.4, 0.4, 0.05])
+    np.testing.assert_allclose(out[30], [0.1, 0.1, 0.1, 0.3])
