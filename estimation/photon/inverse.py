@@ -69,7 +69,7 @@ from estimation.photon.forward import (
 
 VARIANTS = ("paper", "joint")
 INITIALS = ("auto", "radiosity", "local")
-LOBE_FILLS = ("median", "row", "material")
+LOBE_FILLS = ("median", "row", "material", "hybrid")
 
 
 class PhotonConfigError(EstimationConfigError):
@@ -103,8 +103,9 @@ class PhotonConfig:
     min_indirect_share: float = 0.02  # joint fit: below this indirect share a point's lobe basis leaves out S
     rho_d_max: float = 1.0            # rho_d is kept <= this; a point that hits it is flagged
     row_min_sources: int = 3          # the lobe fill needs this many measured lobes in the row (window)
-    lobe_fill: str = "median"         # lobes not measured: "median" of the nearest measured (neighbour_fill), "row"
-                                      # (5.4), "material" (the median of its albedo cluster's measured lobes)
+    lobe_fill: str = "hybrid"         # lobes not measured: "median" of the nearest measured (neighbour_fill), "row"
+                                      # (5.4), "material" (the median of its albedo cluster's measured lobes),
+                                      # "hybrid" (median where lobe_fill_rows hold lobe_fill_nearest, else material)
     materials: int = 4                # material: albedo clusters (estimation/core/fill.py albedo_clusters)
     lobe_fill_nearest: int = 8        # median: of this many nearest measured lobes
     lobe_fill_rows: int = 2           # median: within this many rows of the point
@@ -133,7 +134,7 @@ class PhotonConfig:
             (0 <= self.min_indirect_share < 1, "min_indirect_share", "in [0, 1)"),
             (self.rho_d_max > 0, "rho_d_max", "> 0"),
             (self.row_min_sources >= 1, "row_min_sources", "an integer >= 1"),
-            (self.lobe_fill in LOBE_FILLS, "lobe_fill", "'median', 'row' or 'material'"),
+            (self.lobe_fill in LOBE_FILLS, "lobe_fill", "'median', 'row', 'material' or 'hybrid'"),
             (isinstance(self.materials, int) and self.materials >= 1, "materials", "an integer >= 1"),
             (self.lobe_fill_nearest >= 1, "lobe_fill_nearest", "an integer >= 1"),
             (self.lobe_fill_rows >= 0, "lobe_fill_rows", "an integer >= 0"),
@@ -231,13 +232,14 @@ def row_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: 
 
 
 def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
-                   min_sources: int = 1, nearest: int = 8, rows: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                   min_sources: int = 1, nearest: int = 8, rows: int = 2, *, grow: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Beyond 5.4: points without an estimate take the median of the `nearest` source points within `rows` rows
     of theirs (grid distance, wrapping in phi), channel by channel; values [N, K], source [N] bool -> values,
     filled [N]. Robust where 5.4's interpolation copies the two nearest single estimates: a window that holds
     fewer than `nearest` sources grows by `rows` rows a side until it does (a median of two or three lobes is
     one odd lobe: the duck's row 32 took a 0.5 rad lobe from the three in its window), and a window with fewer
-    than min_sources sources even then is left as it is."""
+    than min_sources sources even then is left as it is (grow False: the window stays at `rows`)."""
     n_rows, n_cols = shape
     out = np.array(values, np.float64)
     filled = np.zeros(len(values), bool)
@@ -246,7 +248,7 @@ def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, s
         tgt = np.nonzero((r_of == r) & ~source)[0]
         reach = rows
         src = np.nonzero(source & (np.abs(r_of - r) <= reach))[0]
-        while len(src) < nearest and reach < n_rows:
+        while grow and len(src) < nearest and reach < n_rows:
             reach += max(rows, 1)
             src = np.nonzero(source & (np.abs(r_of - r) <= reach))[0]
         if len(src) < max(1, min_sources):
@@ -263,12 +265,19 @@ def neighbour_fill(values: np.ndarray, source: np.ndarray, pixels: np.ndarray, s
 def fill_lobes(spec: np.ndarray, source: np.ndarray, pixels: np.ndarray, shape: tuple[int, int],
                cfg: PhotonConfig, albedo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The lobes [N, 4] (rho_s RGB, sigma) of the points without a measured one, by cfg.lobe_fill: "row" (the
-    paper's 5.4 interpolation along the row), "median" (neighbour_fill) or "material" (the median measured lobe
-    of the point's cluster of albedo [N, 3], as methods I and II); -> values, filled [N]."""
-    if cfg.lobe_fill == "material":
+    paper's 5.4 interpolation along the row), "median" (neighbour_fill), "material" (the median measured lobe
+    of the point's cluster of albedo [N, 3], as methods I and II) or "hybrid" (the neighbours' median where
+    lobe_fill_rows rows hold lobe_fill_nearest of them, the material's elsewhere); -> values, filled [N]."""
+    if cfg.lobe_fill in ("material", "hybrid"):
         values, has = material_values(spec, source, albedo_clusters(albedo, source, cfg.materials))
         filled = ~source & has
-        return np.where(filled[:, None], values, spec), filled
+        out = np.where(filled[:, None], values, spec)
+        if cfg.lobe_fill == "hybrid":       # the neighbours' median where enough of them are near
+            near, near_filled = neighbour_fill(spec, source, pixels, shape, cfg.lobe_fill_nearest,
+                                               cfg.lobe_fill_nearest, cfg.lobe_fill_rows, grow=False)
+            out = np.where(near_filled[:, None], near, out)
+            filled = filled | near_filled
+        return out, filled
     if cfg.lobe_fill == "row":
         return row_fill(spec, source, pixels, shape, cfg.row_min_sources)
     return neighbour_fill(spec, source, pixels, shape, cfg.row_min_sources, cfg.lobe_fill_nearest,

@@ -118,3 +118,21 @@ def test_material_lobe_fill_takes_the_lobe_of_the_points_albedo_cluster():
     assert filled.tolist() == [i in (5, 30) for i in range(n)]
     np.testing.assert_allclose(out[5], [0.4, 0.4, 0.4, 0.05])
     np.testing.assert_allclose(out[30], [0.1, 0.1, 0.1, 0.3])
+
+
+def test_hybrid_lobe_fill_takes_the_neighbours_where_enough_are_near_and_the_material_elsewhere():
+    from estimation.photon.inverse import fill_lobes
+    shape = (12, 10)
+    pixels = np.arange(120)
+    albedo = np.tile([0.5, 0.3, 0.1], (120, 1))
+    spec = np.tile([0.3, 0.3, 0.3, 0.1], (120, 1))
+    spec[:50] = [0.2, 0.2, 0.2, 0.2]                       # rows 0-4: lobes the neighbours give
+    source = np.zeros(120, bool)
+    source[:50] = True
+    source[[3, 60]] = False                                # row 0: 8 lobes within 2 rows; row 6: none
+    spec[[3, 60]] = 9.0
+    out, filled = fill_lobes(spec, source, pixels, shape, PhotonConfig(lobe_fill="hybrid", materials=1), albedo)
+    assert filled[3] and filled[60]
+    np.testing.assert_allclose(out[3], [0.2, 0.2, 0.2, 0.2])     # the neighbours' median
+    np.testing.assert_allclose(out[60], [0.2, 0.2, 0.2, 0.2])    # its (only) material's median
+    assert not filled[source].any()
