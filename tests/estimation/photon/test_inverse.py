@@ -125,14 +125,13 @@ def test_hybrid_lobe_fill_takes_the_neighbours_where_enough_are_near_and_the_mat
     shape = (12, 10)
     pixels = np.arange(120)
     albedo = np.tile([0.5, 0.3, 0.1], (120, 1))
-    spec = np.tile([0.3, 0.3, 0.3, 0.1], (120, 1))
-    spec[:50] = [0.2, 0.2, 0.2, 0.2]                       # rows 0-4: lobes the neighbours give
+    spec = np.tile([0.4, 0.4, 0.4, 0.3], (120, 1))       # rows 2-4 (and the material's median): this lobe
+    spec[:20] = [0.2, 0.2, 0.2, 0.1]                       # rows 0-1: another, near pixel 3
     source = np.zeros(120, bool)
     source[:50] = True
-    source[[3, 60]] = False                                # row 0: 8 lobes within 2 rows; row 6: none
-    spec[[3, 60]] = 9.0
+    source[[3, 95]] = False                                # row 0: 8 lobes within 2 rows; row 9: none
+    spec[[3, 95]] = 9.0
     out, filled = fill_lobes(spec, source, pixels, shape, PhotonConfig(lobe_fill="hybrid", materials=1), albedo)
-    assert filled[3] and filled[60]
-    np.testing.assert_allclose(out[3], [0.2, 0.2, 0.2, 0.2])     # the neighbours' median
-    np.testing.assert_allclose(out[60], [0.2, 0.2, 0.2, 0.2])    # its (only) material's median
-    assert not filled[source].any()
+    assert filled[3] and filled[95] and not filled[source].any()
+    np.testing.assert_allclose(out[3], [0.2, 0.2, 0.2, 0.1])     # the neighbours' median
+    np.testing.assert_allclose(out[95], [0.4, 0.4, 0.4, 0.3])    # its (only) material's median
