@@ -158,6 +158,15 @@ METHODS["photon"] = _photon
 FORWARD_MODELS["photon"] = _photon_forward
 
 
+def predict(prep: Prepared, method: str, maps: dict[str, np.ndarray], cfg: EstimationConfig) -> np.ndarray:
+    """Radiance [P, N, 3] of prep's lamps at prep's points, re-rendered from the maps by the method's own forward
+    model (FORWARD_MODELS), else by direct light (eq. 1)."""
+    fn = FORWARD_MODELS.get(method)
+    if fn is not None:
+        return np.asarray(fn(prep, maps, cfg), np.float64)
+    return render_direct(prep.obs, *at_points(prep, maps))
+
+
 def evaluate(prep: Prepared, maps: dict[str, np.ndarray], flags: np.ndarray, predicted: np.ndarray, *,
              method: str, cfg: EstimationConfig) -> dict:
     """Image error (Table 3) against the captures, its floors (the truth through the method's own forward model,
@@ -168,9 +177,7 @@ def evaluate(prep: Prepared, maps: dict[str, np.ndarray], flags: np.ndarray, pre
     truth = prep.session.read_truth()
     if truth is not None:
         t = {"rho_d": truth[0], "rho_s": truth[1], "sigma": truth[2]}
-        forward = FORWARD_MODELS.get(method)
-        at_truth = forward(prep, t, cfg) if forward else render_direct(prep.obs, *at_points(prep, t))
-        out["floors"]["truth"] = image_error(captured, np.asarray(at_truth, np.float64), usable)
+        out["floors"]["truth"] = image_error(captured, predict(prep, method, t, cfg), usable)
         surface = prep.surface & np.isfinite(truth[2])
         d_est = surface & (diffuse_state(flags) == ESTIMATED)
         s_est = surface & (specular_state(flags) == ESTIMATED)

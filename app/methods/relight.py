@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.methods.forward import predict, prepared_for, usable_values
-from app.methods.pipeline import FORWARD_MODELS, load_estimation_config
-from app.methods.prepared import at_points, to_maps
+from app.methods.forward import prepared_for
+from app.methods.pipeline import FORWARD_MODELS, load_estimation_config, predict
+from app.methods.prepared import at_points, captured_radiance, to_maps
 from app.session.store import Session
 from estimation.core.brdf import reflected_radiance
 from estimation.core.observe import lamp_block_geometry, shadow_mask
@@ -237,5 +237,5 @@ def render_rig_lamp(session: Session, method: str, lamp: int) -> RigLampRender:
     maps = session.read_results(method).params
     full = predict(prep, method, maps, load_estimation_config())[0]
     direct = render_direct(prep.obs, *at_points(prep, maps))[0]
-    captured = usable_values(prep)[0][0]
+    captured = captured_radiance(prep)[0][0]
     return RigLampRender(lamp, *(to_maps(prep, a, 0.0).astype(np.float32) for a in (full, direct, captured)))

@@ -23,7 +23,8 @@ import numpy as np
 from app.methods.export.mitsuba_render import NUDGE_COLUMN, NUDGE_ROW, column_radiance, rig_rays
 from app.methods.export.mitsuba_scene import rig_json
 from app.methods.export.surface import ExportSurface, surface_from_maps
-from app.methods.forward import prepared_for, usable_values
+from app.methods.forward import prepared_for
+from app.methods.prepared import captured_radiance
 from app.session.store import Session
 from estimation.core.metrics import heldout_errors
 from estimation.core.rig import lamp_positions
@@ -208,7 +209,7 @@ def score(session: Session, lamps: Sequence[int], stats: RerenderStats) -> dict:
     """heldout_errors of the renders against the captures on the usable pixels whose ray hit the mesh, with the
     count of usable pixels left out because Mitsuba's ray missed the mesh there."""
     prep = prepared_for(session, lamps)
-    captured, usable = usable_values(prep)
+    captured, usable = captured_radiance(prep)
     usable = usable & np.isfinite(captured).all(-1)
     px = prep.obs.pixels
     pred = np.stack([m.reshape(-1, 3)[px] for m in stats.mean])

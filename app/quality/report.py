@@ -16,10 +16,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from app.methods.events import EstimationSink, Stage, emitter
-from app.methods.forward import forward_name, predict, prepared_for, usable_values
+from app.methods.forward import forward_name, prepared_for
 from app.methods.method_report import PARAMETERS, ImageError, MethodReport
-from app.methods.pipeline import EstimationConfig, load_estimation_config
-from app.methods.prepared import PipelineError
+from app.methods.pipeline import EstimationConfig, load_estimation_config, predict
+from app.methods.prepared import PipelineError, captured_radiance
 from app.methods.relight import ViewSpec, relight_surface, render_relit, view_scene
 from app.quality.figures import (
     difference_figure,
@@ -34,7 +34,7 @@ from app.quality.figures import (
 from app.quality.mitsuba_rerender import RerenderSettings, mitsuba_heldout, require_mitsuba
 from app.session import atomic
 from app.session.store import CAPTURES_DIR, MANIFEST, REPORT, RESULTS_DIR, Session
-from estimation.core.metrics import heldout_errors
+from estimation.core.metrics import heldout_errors, scale_255
 from estimation.core.states import (
     ESTIMATED,
     NO_SURFACE,
@@ -106,7 +106,7 @@ def heldout(session: Session, results: list[MethodResult], cfg: EstimationConfig
     if not lamps or not results:
         return {}
     prep = prepared_for(session, lamps)
-    captured, usable = usable_values(prep)
+    captured, usable = captured_radiance(prep)
     usable = usable & np.isfinite(captured).all(-1)
     out = {}
     for r in results:
@@ -120,14 +120,13 @@ def difference_images(session: Session, results: list[MethodResult], lamp: int, 
                       ) -> tuple[dict[str, np.ndarray], float]:
     """|captured - re-rendered| summed over RGB per method [R, C] on Table 3's 0-255 scale, and that scale.
 
-    255 is the 99.9th percentile of the lamp's usable captured radiance (estimation/metrics.image_error);
+    255 is the 99.9th percentile of the lamp's usable captured radiance (estimation.core.metrics.scale_255);
     NaN off the surface and where the capture is NaN, inf or clipped.
     """
     prep = prepared_for(session, [lamp])
-    captured, usable = usable_values(prep)
+    captured, usable = captured_radiance(prep)
     c = captured[0][usable[0]]
-    top = float(np.percentile(c, 99.9)) if c.size else 0.0
-    scale = 255.0 / top if top > 0 else 0.0
+    top, scale = scale_255(c) if c.size else (0.0, 0.0)
     shape = prep.surface.shape
     out = {}
     for r in results:

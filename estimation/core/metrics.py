@@ -8,6 +8,12 @@ from estimation.core.noise import noise_sd
 from estimation.core.rig import SensorConfig
 
 
+def scale_255(values: np.ndarray) -> tuple[float, float]:
+    """Table 3's scale of one capture: its 99.9th percentile of usable values and the factor that maps it to 255."""
+    top = float(np.percentile(values, 99.9))
+    return top, 255.0 / top if top > 0 else 0.0
+
+
 def image_error(captured: np.ndarray, predicted: np.ndarray, usable: np.ndarray) -> dict:
     """Table 3: mean and variance of |captured - predicted| summed over RGB on a 0-255 scale, and relative RMSE.
 
@@ -22,8 +28,7 @@ def image_error(captured: np.ndarray, predicted: np.ndarray, usable: np.ndarray)
             per_lamp.append(None)
             continue
         c, q = captured[p][m], predicted[p][m]
-        top = float(np.percentile(c, 99.9))
-        scale = 255.0 / top if top > 0 else 0.0
+        top, scale = scale_255(c)
         d = np.abs(c - q).sum(axis=1) * scale
         diffs.append(d)
         rel_num += float(np.sum((c - q) ** 2))
@@ -61,8 +66,7 @@ def noise_floor(captured: np.ndarray, usable: np.ndarray, sensor: SensorConfig) 
             per_lamp.append(None)
             continue
         c = captured[p][m]
-        top = float(np.percentile(c, 99.9))
-        scale = 255.0 / top if top > 0 else 0.0
+        top, scale = scale_255(c)
         sd = noise_sd(c * sensor.gain, sensor) / sensor.gain                  # [n, 3] radiance units
         mean = np.sqrt(2 / np.pi) * sd.sum(axis=1) * scale
         var = (1 - 2 / np.pi) * (sd**2).sum(axis=1) * scale**2

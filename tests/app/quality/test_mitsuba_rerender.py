@@ -13,9 +13,9 @@ import pytest
 
 from app.acquisition.simulate import SimOptions, simulate_session
 from app.cli.main import main
-from app.methods.forward import prepared_for, usable_values
+from app.methods.forward import prepared_for
 from app.methods.pipeline import estimate_session, load_estimation_config
-from app.methods.prepared import at_points
+from app.methods.prepared import at_points, captured_radiance
 from app.quality.mitsuba_rerender import RerenderSettings, render_lamps, require_mitsuba
 from estimation.core.rerender import render_direct
 from estimation.core.rig import RigConfig
@@ -72,7 +72,7 @@ def test_truth_rerendered_by_mitsuba_matches_the_simulated_capture(sphere):
     rd, rs, sg = sphere.read_truth()
     stats = render_lamps(MI, sphere, {"rho_d": rd, "rho_s": rs, "sigma": sg}, [HELD_OUT], RerenderSettings(spp=4))
     prep = prepared_for(sphere, [HELD_OUT])
-    captured, usable = usable_values(prep)
+    captured, usable = captured_radiance(prep)
     px = prep.obs.pixels
     ok = usable[0] & stats.hit.reshape(-1)[px] & (captured[0].sum(-1) > 0)
     c, m = captured[0][ok], stats.mean[0].reshape(-1, 3)[px][ok]
